@@ -1,0 +1,42 @@
+# Every user-facing target builds (or refreshes) the local virtual environment first.
+PYTHON ?= python3.11
+VENV   := .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed
+ARGS   ?=
+export MUJOCO_GL ?= egl
+export JAX_COMPILATION_CACHE_DIR ?= $(CURDIR)/.jax_cache
+
+.PHONY: test test-slow train bench bench-quick lint experiments clean
+
+$(STAMP): pyproject.toml
+	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "error: $(PYTHON) not found (dexjax needs Python >= 3.11; set PYTHON=...)"; exit 1; }
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip setuptools wheel
+	$(PY) -m pip install -q -e ".[dev]"
+	@touch $(STAMP)
+
+test: $(STAMP)
+	$(PY) -m pytest -q -x --timeout=900 $(PYTEST_ARGS)
+
+test-slow: $(STAMP)
+	$(PY) -m pytest -q -m slow --timeout=3600 $(PYTEST_ARGS)
+
+train: $(STAMP)
+	$(PY) -m dexjax.train $(ARGS)
+
+bench: $(STAMP)
+	$(PY) -m bench $(ARGS)
+
+bench-quick: $(STAMP)
+	$(PY) -m bench --quick $(ARGS)
+
+experiments: $(STAMP)
+	$(PY) -m experiments $(ARGS)
+
+lint: $(STAMP)
+	$(PY) -m ruff check dexjax tests bench experiments
+
+clean:
+	rm -rf $(VENV) .jax_cache .pytest_cache build *.egg-info runs bench/results/tmp
+	find . -name __pycache__ -type d -prune -exec rm -rf {} +

@@ -1,0 +1,432 @@
+"""The one frozen configuration tree of dexjax.
+
+Every default comes from the paper's Tables 1-3 (cited per field) or, where the paper is
+silent, from what DESIGN.md and the issues fix. ``Config.validate()`` runs before anything
+compiles and raises ``ValueError`` naming the field and its allowed range. The tree
+round-trips through JSON (``to_json`` / ``from_json``) and takes command-line overrides in
+the dotted form ``--env.task pointer`` (see ``from_cli``).
+
+Each section is a frozen dataclass: hashable, so a whole section can be closed over or
+passed as a static argument to ``jax.jit``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import typing
+from typing import Any, Literal, Sequence
+
+TASKS = ("reach", "pointer")
+AGENTS = ("sac", "ddpg", "ppo")
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvConfig:
+    """The MJX two-finger hand and its task (paper Sections 3.1-3.3)."""
+
+    task: str = "reach"
+    """Task name: ``"reach"`` (fingertip to a random target) or ``"pointer"`` (turn a pointer)."""
+    episode_length: int = 500
+    """Control steps per episode (Section 3.1: 500 steps)."""
+    ctrl_dt: float = 0.02
+    """Control period in seconds (Section 3.1: 0.02 s)."""
+    sim_substeps: int = 4
+    """Physics sub-steps per control step (physics dt = ctrl_dt / sim_substeps)."""
+    impl: str = "jax"
+    """MJX implementation: ``"jax"`` (differentiable, default) or ``"warp"`` (where installed)."""
+    solver_iterations: int = 2
+    """MJX constraint-solver iterations (DESIGN.md: 2 instead of MuJoCo's default, ~6x faster)."""
+    ls_iterations: int = 4
+    """MJX solver line-search iterations."""
+    alpha_s: float = 0.2
+    """Smoothness of the distance loss, eq. 13 (Section 2.3: 0.2)."""
+    alpha_a: float = 0.3
+    """U-shape coefficient of the action loss, eq. 16 (Section 2.3: 0.3)."""
+    action_cost_weight: float = 0.1
+    """Weight of the U-shaped action loss in the task cost (paper silent)."""
+    distance_scale: float = 10.0
+    """Task errors are multiplied by this before eq. 13 (metres / radians -> O(1) units)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class DynamicsConfig:
+    """GAN-trained dynamics ensemble (Section 2.1, Table 2, eqs. 1-4, 21)."""
+
+    ensemble_size: int = 3
+    """Members of the ensemble, ES in eq. 21 (paper: 3)."""
+    num_polar_layers: int = 2
+    """Polar micro-blocks (kernel-1 conv + Dense + ReLU) in series (Table 2: 2)."""
+    polar_channels: int = 16
+    """Output channels of the kernel-1 polarity convolution (Section 2.1: 16)."""
+    hidden_size: int = 256
+    """Neurons of each Dense layer (Table 2: 256)."""
+    num_mapping_layers: int = 3
+    """Dense mapping layers after the polar blocks, the last one linear (Section 2.1: 3)."""
+    chi: float = 0.4
+    """Adversarial coefficient of eq. 3 (Table 2: 0.4); 0 is the no-GAN ablation (Fig. 9)."""
+    learning_rate: float = 1e-4
+    """AdamW learning rate of generator and discriminator (Table 2: 1e-4)."""
+    weight_decay: float = 1e-4
+    """AdamW weight decay (Table 2: 1e-4)."""
+    batch_size: int = 256
+    """Minibatch per ensemble member and update (each member draws its own bootstrap batch)."""
+    conditional_discriminator: bool = False
+    """If True the discriminator also sees (s_t, a_t); the paper's default is unconditional."""
+    confidence_scale: float = 1.0
+    """Confidence rule: conf = clip(confidence_scale * u_ref / (u + eps), 0, 1), see
+    ``dexjax.dynamics.confidence``."""
+
+
+@dataclasses.dataclass(frozen=True)
+class PlannerConfig:
+    """Adaptive iLQR planning kernel (Sections 2.2-2.4, eqs. 5-18, Table 3)."""
+
+    horizon: int = 15
+    """Planning horizon H (Table 3: 15; 10 in the MPC experiment)."""
+    max_iterations: int = 20
+    """Maximum iLQR iterations (Table 3: 20)."""
+    mu0: float = 0.1
+    """Initial Levenberg-Marquardt regularisation mu (Table 3: 0.1)."""
+    mu_min: float = 1e-6
+    """Below this mu is set to 0 (Tassa et al. 2012)."""
+    mu_max: float = 10.0
+    """Largest mu; beyond it the iteration gives up (Table 3: 10)."""
+    delta0: float = 1.5
+    """Base factor of the mu schedule (Table 3: Delta_0 = 1.5)."""
+    delta_star: float = 1.2
+    """Initial value of the running factor Delta (Table 3: Delta* = 1.2)."""
+    alpha_decay: float = 1.1
+    """Line search divides alpha by this until the cost falls (Section 2.4: 1.1)."""
+    alpha_min: float = 0.05
+    """Floor of the line-search step; reaching it grows mu and reruns the backward pass."""
+    line_search: str = "sequential"
+    """``"sequential"`` (paper) or ``"parallel"`` (K step sizes in one vmapped rollout)."""
+    num_parallel_alphas: int = 8
+    """Step sizes evaluated at once by the parallel line search."""
+    regularization: str = "state"
+    """``"state"`` (V'_xx + mu I, eqs. 11-12) or ``"control"`` (Q_uu + mu I)."""
+    second_order: bool = False
+    """Include second-order dynamics terms (DDP); off by default."""
+    tolerance: float = 1e-6
+    """Relative cost decrease below which the solve counts as converged."""
+
+
+@dataclasses.dataclass(frozen=True)
+class SACConfig:
+    """Improved SAC (Section 2.5, Table 1, eqs. 19-30)."""
+
+    learning_rate: float = 3e-4
+    """Adam learning rate of actor, critics, value and temperature (Table 1: 3e-4)."""
+    hidden_sizes: tuple[int, ...] = (256, 256)
+    """Hidden layers of every network (Table 1: 2 layers of 256)."""
+    discount: float = 0.99
+    """Discount factor gamma (Table 1: 0.99)."""
+    batch_size: int = 256
+    """Minibatch of one gradient step (Table 1: 256)."""
+    reward_scale: float = 10.0
+    """SAC-v1 reward scale; Table 1's "entropy coefficient tmp = 10" read as reward scale 10 with
+    temperature 1 (DESIGN.md note 3)."""
+    init_temperature: float = 1.0
+    """Temperature alpha; fixed unless ``learn_temperature`` (DESIGN.md note 3)."""
+    learn_temperature: bool = False
+    """SAC-v2 automatic temperature tuning towards ``target_entropy``."""
+    target_entropy: float | None = None
+    """Target entropy for the learned temperature; None means -action_size."""
+    tau: float = 0.005
+    """Polyak factor of the target value network."""
+    confidence_weighting: bool = True
+    """Weight the HVAT critic loss by the model's confidence (eq. 20); False is an ablation."""
+    normalize_observations: bool = True
+    """Running mean/std observation normalisation kept in the state."""
+
+
+@dataclasses.dataclass(frozen=True)
+class ReplayConfig:
+    """Device-resident replay buffers (real and HVAT partitions)."""
+
+    capacity: int = 1_000_000
+    """Rows of the real-transition ring buffer."""
+    hvat_capacity: int = 200_000
+    """Rows of the HVAT ring buffer."""
+    hvat_fraction: float = 0.25
+    """Fraction of each SAC minibatch drawn from the HVAT buffer, in [0, 1]."""
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """The train step (Table 4) and the host loop."""
+
+    agent: str = "sac"
+    """Algorithm: ``"sac"`` (improved SAC), ``"ddpg"`` or ``"ppo"``."""
+    hvat: bool = True
+    """Generate and learn from HVAT data; False gives the plain-SAC ablation."""
+    seed: int = 0
+    """Root PRNG seed."""
+    num_seeds: int = 1
+    """Independent seeds trained at once, vmapped in one jit."""
+    num_envs: int = 16
+    """Vectorised MJX environments stepped per train step."""
+    total_env_steps: int = 100_000
+    """Budget of environment steps (summed over envs)."""
+    warmup_steps: int = 5_000
+    """Environment steps with uniform random actions and no updates."""
+    sac_updates_per_step: int = 4
+    """K: gradient steps per train step (one train step = num_envs env steps)."""
+    model_update_every: int = 50
+    """M: train steps between dynamics-model rounds."""
+    model_updates_per_round: int = 20
+    """Gradient steps of the ensemble per round."""
+    plan_every: int = 50
+    """P: train steps between HVAT generation rounds."""
+    plan_batch: int = 64
+    """Start states planned in parallel per HVAT round."""
+    chunk_length: int = 100
+    """Train steps fused in one jitted ``lax.scan``; host work happens between chunks."""
+    eval_every: int = 1
+    """Chunks between evaluations."""
+    eval_episodes: int = 4
+    """Deterministic evaluation episodes (vmapped)."""
+    eval_episode_length: int = 100
+    """Control steps of an evaluation episode."""
+    video_every: int = 0
+    """Chunks between evaluation videos; 0 disables video."""
+    checkpoint_every: int = 5
+    """Chunks between checkpoints; 0 disables checkpoints."""
+    max_checkpoints: int = 3
+    """Checkpoints kept on disk."""
+    run_dir: str = "runs"
+    """Parent folder of run folders."""
+    run_name: str = ""
+    """Run folder name; empty means a timestamp."""
+    tensorboard: bool = True
+    """Write TensorBoard event files."""
+    progress: bool = True
+    """Show a progress bar."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """The whole configuration: one frozen tree, validated once before compiling."""
+
+    env: EnvConfig = EnvConfig()
+    dynamics: DynamicsConfig = DynamicsConfig()
+    planner: PlannerConfig = PlannerConfig()
+    sac: SACConfig = SACConfig()
+    replay: ReplayConfig = ReplayConfig()
+    train: TrainConfig = TrainConfig()
+
+    # ------------------------------------------------------------------ validation
+    def validate(self) -> "Config":
+        """Checks every field; raises ``ValueError`` naming the field and its allowed range.
+
+        Returns:
+          ``self``, so ``cfg = Config(...).validate()`` reads naturally.
+        """
+        _check_types(self, "")
+        e, d, p, s, r, t = self.env, self.dynamics, self.planner, self.sac, self.replay, self.train
+        _choice("env.task", e.task, TASKS)
+        _choice("env.impl", e.impl, ("jax", "warp"))
+        _positive_int("env.episode_length", e.episode_length)
+        _positive("env.ctrl_dt", e.ctrl_dt)
+        _positive_int("env.sim_substeps", e.sim_substeps)
+        _positive_int("env.solver_iterations", e.solver_iterations)
+        _positive_int("env.ls_iterations", e.ls_iterations)
+        _positive("env.alpha_s", e.alpha_s)
+        _positive("env.alpha_a", e.alpha_a)
+        _nonnegative("env.action_cost_weight", e.action_cost_weight)
+        _positive("env.distance_scale", e.distance_scale)
+
+        _positive_int("dynamics.ensemble_size", d.ensemble_size)
+        if d.ensemble_size < 2:
+            raise ValueError("dynamics.ensemble_size must be >= 2 (eq. 21 needs a variance across "
+                             f"members), got {d.ensemble_size}")
+        _positive_int("dynamics.num_polar_layers", d.num_polar_layers)
+        _positive_int("dynamics.polar_channels", d.polar_channels)
+        _positive_int("dynamics.hidden_size", d.hidden_size)
+        _positive_int("dynamics.num_mapping_layers", d.num_mapping_layers)
+        _unit_interval("dynamics.chi", d.chi)
+        _positive("dynamics.learning_rate", d.learning_rate)
+        _nonnegative("dynamics.weight_decay", d.weight_decay)
+        _positive_int("dynamics.batch_size", d.batch_size)
+        _positive("dynamics.confidence_scale", d.confidence_scale)
+
+        _positive_int("planner.horizon", p.horizon)
+        _positive_int("planner.max_iterations", p.max_iterations)
+        _positive("planner.mu0", p.mu0)
+        _nonnegative("planner.mu_min", p.mu_min)
+        if not p.mu_max > p.mu0:
+            raise ValueError(f"planner.mu_max must be > planner.mu0 ({p.mu0}), got {p.mu_max}")
+        for name in ("delta0", "delta_star", "alpha_decay"):
+            v = getattr(p, name)
+            if not v > 1.0:
+                raise ValueError(f"planner.{name} must be > 1, got {v}")
+        if not 0.0 < p.alpha_min <= 1.0:
+            raise ValueError(f"planner.alpha_min must be in (0, 1], got {p.alpha_min}")
+        _choice("planner.line_search", p.line_search, ("sequential", "parallel"))
+        _positive_int("planner.num_parallel_alphas", p.num_parallel_alphas)
+        _choice("planner.regularization", p.regularization, ("state", "control"))
+        _nonnegative("planner.tolerance", p.tolerance)
+
+        _positive("sac.learning_rate", s.learning_rate)
+        if len(s.hidden_sizes) == 0 or any(int(h) <= 0 for h in s.hidden_sizes):
+            raise ValueError(f"sac.hidden_sizes must be a non-empty tuple of positive ints, "
+                             f"got {s.hidden_sizes}")
+        if not 0.0 <= s.discount < 1.0:
+            raise ValueError(f"sac.discount must be in [0, 1), got {s.discount}")
+        _positive_int("sac.batch_size", s.batch_size)
+        _positive("sac.reward_scale", s.reward_scale)
+        _positive("sac.init_temperature", s.init_temperature)
+        if not 0.0 < s.tau <= 1.0:
+            raise ValueError(f"sac.tau must be in (0, 1], got {s.tau}")
+
+        _positive_int("replay.capacity", r.capacity)
+        _positive_int("replay.hvat_capacity", r.hvat_capacity)
+        _unit_interval("replay.hvat_fraction", r.hvat_fraction)
+        if r.capacity < s.batch_size:
+            raise ValueError(f"replay.capacity ({r.capacity}) must be >= sac.batch_size "
+                             f"({s.batch_size})")
+        if r.capacity < d.batch_size:
+            raise ValueError(f"replay.capacity ({r.capacity}) must be >= dynamics.batch_size "
+                             f"({d.batch_size})")
+        if t.hvat and r.hvat_capacity < t.plan_batch * p.horizon:
+            raise ValueError(f"replay.hvat_capacity ({r.hvat_capacity}) must be >= one HVAT round "
+                             f"(train.plan_batch * planner.horizon = {t.plan_batch * p.horizon})")
+
+        _choice("train.agent", t.agent, AGENTS)
+        if t.hvat and t.agent != "sac":
+            raise ValueError(f"train.hvat=True needs train.agent='sac', got agent={t.agent!r}")
+        if t.seed < 0:
+            raise ValueError(f"train.seed must be >= 0, got {t.seed}")
+        for name in ("num_seeds", "num_envs", "total_env_steps", "sac_updates_per_step",
+                     "model_update_every", "model_updates_per_round", "plan_every", "plan_batch",
+                     "chunk_length", "eval_every", "eval_episodes", "eval_episode_length",
+                     "max_checkpoints"):
+            _positive_int(f"train.{name}", getattr(t, name))
+        for name in ("warmup_steps", "video_every", "checkpoint_every"):
+            if getattr(t, name) < 0:
+                raise ValueError(f"train.{name} must be >= 0, got {getattr(t, name)}")
+        if t.total_env_steps < t.num_envs:
+            raise ValueError(f"train.total_env_steps ({t.total_env_steps}) must be >= "
+                             f"train.num_envs ({t.num_envs})")
+        return self
+
+    # ------------------------------------------------------------------ serialisation
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_json(self, indent: int = 2) -> str:
+        return json.dumps(self.to_dict(), indent=indent, sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "Config":
+        """Builds a Config from a nested dict; unknown keys raise ``ValueError``."""
+        return _from_dict(cls, d, "")
+
+    @classmethod
+    def from_json(cls, s: str) -> "Config":
+        return cls.from_dict(json.loads(s))
+
+    def replace(self, **dotted: Any) -> "Config":
+        """Returns a copy with dotted overrides, e.g. ``cfg.replace(**{"env.task": "pointer"})``."""
+        d = self.to_dict()
+        for key, value in dotted.items():
+            section, _, field = key.partition(".")
+            if section not in d or not field or field not in d[section]:
+                raise ValueError(f"unknown config field {key!r}")
+            d[section][field] = value
+        return Config.from_dict(d)
+
+
+def from_cli(argv: Sequence[str] | None = None, default: Config | None = None) -> Config:
+    """Parses ``--section.field value`` overrides (tyro), validates and returns the Config."""
+    import tyro
+
+    cfg = tyro.cli(Config, args=argv, default=default or Config(),
+                   config=(tyro.conf.FlagConversionOff,))
+    return cfg.validate()
+
+
+# ---------------------------------------------------------------------- helpers
+def _from_dict(cls, d: dict[str, Any], prefix: str):
+    if not isinstance(d, dict):
+        raise ValueError(f"config section {prefix or 'root'!r} must be a mapping, got {type(d)}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = set(d) - set(fields)
+    if unknown:
+        raise ValueError(f"unknown config field(s) {sorted(prefix + k for k in unknown)}")
+    hints = typing.get_type_hints(cls)
+    kwargs = {}
+    for name, value in d.items():
+        hint = hints[name]
+        if dataclasses.is_dataclass(hint):
+            kwargs[name] = _from_dict(hint, value, f"{prefix}{name}.")
+        elif typing.get_origin(hint) is tuple and isinstance(value, list):
+            kwargs[name] = tuple(value)
+        else:
+            kwargs[name] = value
+    return cls(**kwargs)
+
+
+def _check_types(node, prefix: str) -> None:
+    hints = typing.get_type_hints(type(node))
+    for f in dataclasses.fields(node):
+        value, hint, name = getattr(node, f.name), hints[f.name], prefix + f.name
+        if dataclasses.is_dataclass(hint):
+            if not isinstance(value, hint):
+                raise ValueError(f"{name} must be a {hint.__name__}, got {type(value).__name__}")
+            _check_types(value, name + ".")
+            continue
+        if not _type_ok(value, hint):
+            raise ValueError(f"{name} must be of type {_hint_name(hint)}, got {value!r} "
+                             f"({type(value).__name__})")
+
+
+def _type_ok(value, hint) -> bool:
+    origin = typing.get_origin(hint)
+    if hint is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if hint is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if hint is bool:
+        return isinstance(value, bool)
+    if hint is str:
+        return isinstance(value, str)
+    if origin is tuple:
+        return isinstance(value, tuple) and all(
+            isinstance(v, int) and not isinstance(v, bool) for v in value)
+    if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)):
+        return any(_type_ok(value, a) if a is not type(None) else value is None
+                   for a in typing.get_args(hint))
+    if origin is Literal:
+        return value in typing.get_args(hint)
+    return True
+
+
+def _hint_name(hint) -> str:
+    return getattr(hint, "__name__", str(hint))
+
+
+def _positive(name: str, v) -> None:
+    if not v > 0:
+        raise ValueError(f"{name} must be > 0, got {v}")
+
+
+def _positive_int(name: str, v) -> None:
+    if not v >= 1:
+        raise ValueError(f"{name} must be an integer >= 1, got {v}")
+
+
+def _nonnegative(name: str, v) -> None:
+    if not v >= 0:
+        raise ValueError(f"{name} must be >= 0, got {v}")
+
+
+def _unit_interval(name: str, v) -> None:
+    if not 0.0 <= v <= 1.0:
+        raise ValueError(f"{name} must be in [0, 1], got {v}")
+
+
+def _choice(name: str, v, allowed) -> None:
+    if v not in allowed:
+        raise ValueError(f"{name} must be one of {list(allowed)}, got {v!r}")
