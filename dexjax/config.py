@@ -142,6 +142,67 @@ class SACConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class DDPGConfig:
+    """DDPG baseline (Lillicrap et al. 2016; paper Section 3.3 comparison)."""
+
+    actor_learning_rate: float = 3e-4
+    """Adam learning rate of the deterministic actor (same as SAC, Table 1)."""
+    critic_learning_rate: float = 3e-4
+    """Adam learning rate of the Q critic (same as SAC, Table 1)."""
+    hidden_sizes: tuple[int, ...] = (256, 256)
+    """Hidden layers of actor and critic (as SAC, Table 1)."""
+    discount: float = 0.99
+    """Discount factor gamma (Table 1: 0.99)."""
+    batch_size: int = 256
+    """Minibatch of one gradient step (Table 1: 256)."""
+    reward_scale: float = 1.0
+    """Rewards are multiplied by this in the critic target."""
+    tau: float = 0.005
+    """Polyak factor of the target actor and critic (``optax.incremental_update``)."""
+    exploration_noise: float = 0.1
+    """Std of the Gaussian exploration noise added to the actor's action (then clipped)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class PPOConfig:
+    """On-policy baselines: PPO, A2C and vanilla policy gradient as settings of one code path."""
+
+    algorithm: str = "ppo"
+    """``"ppo"`` (clipped surrogate + GAE), ``"a2c"`` (advantage actor-critic, no clipping, one
+    epoch) or ``"pg"`` (REINFORCE with Monte-Carlo returns)."""
+    learning_rate: float = 3e-4
+    """Adam learning rate of policy and value network (one optimiser)."""
+    hidden_sizes: tuple[int, ...] = (64, 64)
+    """Hidden layers of the policy and of the value network."""
+    discount: float = 0.99
+    """Discount factor gamma."""
+    gae_lambda: float = 0.95
+    """GAE lambda (ppo, a2c); pg uses lambda = 1 with no value bootstrap inside the rollout."""
+    clip_epsilon: float = 0.2
+    """PPO ratio clip; ignored by a2c and pg."""
+    value_coef: float = 0.5
+    """Weight of the value loss."""
+    entropy_coef: float = 0.0
+    """Weight of the entropy bonus (Gaussian entropy before squashing)."""
+    num_epochs: int = 4
+    """Passes over each rollout (ppo); a2c and pg always use 1."""
+    num_minibatches: int = 4
+    """Minibatches per epoch (ppo); a2c and pg use the whole rollout as one batch."""
+    rollout_length: int = 64
+    """T: environment steps per env between updates."""
+    max_grad_norm: float = 0.5
+    """Global gradient-norm clip."""
+    normalize_advantages: bool = True
+    """Standardise advantages per minibatch."""
+    pg_baseline: bool = False
+    """pg only: subtract the learned value as a baseline (off = plain REINFORCE)."""
+    reward_scale: float = 1.0
+    """Rewards are multiplied by this before returns are computed."""
+    init_log_std: float = -0.5
+    """Initial log std of the state-independent Gaussian policy."""
+
+
+@dataclasses.dataclass(frozen=True)
 class ReplayConfig:
     """Device-resident replay buffers (real and HVAT partitions)."""
 
@@ -213,6 +274,8 @@ class Config:
     dynamics: DynamicsConfig = DynamicsConfig()
     planner: PlannerConfig = PlannerConfig()
     sac: SACConfig = SACConfig()
+    ddpg: DDPGConfig = DDPGConfig()
+    ppo: PPOConfig = PPOConfig()
     replay: ReplayConfig = ReplayConfig()
     train: TrainConfig = TrainConfig()
 
@@ -279,6 +342,8 @@ class Config:
         _positive("sac.init_temperature", s.init_temperature)
         if not 0.0 < s.tau <= 1.0:
             raise ValueError(f"sac.tau must be in (0, 1], got {s.tau}")
+
+        _validate_baselines(self.ddpg, self.ppo)
 
         _positive_int("replay.capacity", r.capacity)
         _positive_int("replay.hvat_capacity", r.hvat_capacity)
@@ -348,6 +413,32 @@ def from_cli(argv: Sequence[str] | None = None, default: Config | None = None) -
 
 
 # ---------------------------------------------------------------------- helpers
+def _validate_baselines(dd: "DDPGConfig", pp: "PPOConfig") -> None:
+    """Validation of the ``ddpg`` and ``ppo`` sections."""
+    for sec, c in (("ddpg", dd), ("ppo", pp)):
+        if len(c.hidden_sizes) == 0 or any(int(h) <= 0 for h in c.hidden_sizes):
+            raise ValueError(f"{sec}.hidden_sizes must be a non-empty tuple of positive ints, "
+                             f"got {c.hidden_sizes}")
+        if not 0.0 <= c.discount < 1.0:
+            raise ValueError(f"{sec}.discount must be in [0, 1), got {c.discount}")
+        _positive(f"{sec}.reward_scale", c.reward_scale)
+    _positive("ddpg.actor_learning_rate", dd.actor_learning_rate)
+    _positive("ddpg.critic_learning_rate", dd.critic_learning_rate)
+    _positive_int("ddpg.batch_size", dd.batch_size)
+    if not 0.0 < dd.tau <= 1.0:
+        raise ValueError(f"ddpg.tau must be in (0, 1], got {dd.tau}")
+    _nonnegative("ddpg.exploration_noise", dd.exploration_noise)
+    _choice("ppo.algorithm", pp.algorithm, ("ppo", "a2c", "pg"))
+    _positive("ppo.learning_rate", pp.learning_rate)
+    _unit_interval("ppo.gae_lambda", pp.gae_lambda)
+    _positive("ppo.clip_epsilon", pp.clip_epsilon)
+    _nonnegative("ppo.value_coef", pp.value_coef)
+    _nonnegative("ppo.entropy_coef", pp.entropy_coef)
+    for name in ("num_epochs", "num_minibatches", "rollout_length"):
+        _positive_int(f"ppo.{name}", getattr(pp, name))
+    _positive("ppo.max_grad_norm", pp.max_grad_norm)
+
+
 def _from_dict(cls, d: dict[str, Any], prefix: str):
     if not isinstance(d, dict):
         raise ValueError(f"config section {prefix or 'root'!r} must be a mapping, got {type(d)}")
