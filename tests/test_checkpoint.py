@@ -1,4 +1,4 @@
-"""Checkpointer: bit-identical roundtrip, max_to_keep, corruption fallback, NaN and shape refusal."""
+"""Checkpointer: bit-identical roundtrip, max_to_keep, corruption fallback, NaN, shape errors."""
 
 import json
 import logging
@@ -59,7 +59,7 @@ def assert_identical(a, b):
     la, ta = jax.tree_util.tree_flatten(a)
     lb, tb = jax.tree_util.tree_flatten(b)
     assert ta == tb
-    for x, y in zip(la, lb):
+    for x, y in zip(la, lb, strict=True):
         assert x.dtype == y.dtype and x.shape == y.shape
         if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
             x, y = jax.random.key_data(x), jax.random.key_data(y)
