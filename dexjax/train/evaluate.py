@@ -1,0 +1,80 @@
+"""Deterministic evaluation episodes, vmapped over episodes and seeds.
+
+Evaluation goals come from a fixed key (``cfg.train.seed`` folded with a constant), so every
+evaluation of a run, and of a resumed run, sees the same start states and goals. The same
+function with uniform random actions gives the random-policy reference of the normalised
+score (DESIGN.md note 9).
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+
+EVAL_KEY_SALT = 0x5EED
+
+
+def eval_keys(seed: int, num_episodes: int) -> jax.Array:
+    """``[E, 2]`` fixed evaluation reset keys of a run."""
+    return jax.random.split(jax.random.fold_in(jax.random.PRNGKey(seed), EVAL_KEY_SALT),
+                            num_episodes)
+
+
+def make_episode(env, length: int, action_fn: Callable, with_trajectory: bool = False):
+    """One evaluation episode of ``length`` steps (no auto-reset) on the raw ``env``.
+
+    ``action_fn(policy, obs, key) -> action``. Returns ``episode(policy, reset_key, act_key)
+    -> metrics`` with the summed reward ``return``, the mean and final task error, and, if
+    ``with_trajectory``, the ``EnvState`` of every step (for rendering).
+    """
+
+    def episode(policy, reset_key, act_key):
+        state = env.reset(reset_key)
+
+        def body(st, k):
+            nxt = env.step(st, action_fn(policy, st.obs, k))
+            out = (nxt.reward, nxt.metrics["distance"])
+            return nxt, (out, nxt if with_trajectory else None)
+
+        last, ((rewards, dist), traj) = jax.lax.scan(body, state,
+                                                    jax.random.split(act_key, length))
+        metrics = {"return": rewards.sum(), "distance_mean": dist.mean(),
+                   "distance_final": dist[-1]}
+        return (metrics, traj) if with_trajectory else metrics
+
+    return episode
+
+
+def make_evaluator(env, agent, num_episodes: int, length: int, seed: int):
+    """Returns jitted ``(evaluate(agent_states[S]) -> metrics[S, E], evaluate_random() ->
+    metrics[E])`` of deterministic-policy and uniform-random episodes on fixed goals."""
+    keys = eval_keys(seed, num_episodes)
+    act_keys = jax.random.split(jax.random.fold_in(keys[0], 1), num_episodes)
+    policy_ep = make_episode(env, length,
+                             lambda st, obs, k: agent.act(st, obs, k, True))
+    random_ep = make_episode(env, length,
+                             lambda _, obs, k: jax.random.uniform(
+                                 k, (env.action_size,), minval=-1.0, maxval=1.0))
+
+    @jax.jit
+    def evaluate(agent_states):
+        per_seed = lambda st: jax.vmap(policy_ep, in_axes=(None, 0, 0))(st, keys, act_keys)
+        return jax.vmap(per_seed)(agent_states)
+
+    @jax.jit
+    def evaluate_random():
+        return jax.vmap(random_ep, in_axes=(None, 0, 0))(None, keys, act_keys)
+
+    return evaluate, evaluate_random
+
+
+def summarize(metrics: dict[str, jax.Array]) -> dict[str, float]:
+    """Means over seeds and episodes, plus per-seed mean return as ``return/seed<i>``."""
+    out = {f"eval/{k}": float(jnp.mean(v)) for k, v in metrics.items()}
+    ret = jnp.asarray(metrics["return"])
+    if ret.ndim == 2:
+        for i, r in enumerate(ret.mean(axis=1)):
+            out[f"eval/return/seed{i}"] = float(r)
+    return out

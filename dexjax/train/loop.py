@@ -1,0 +1,199 @@
+"""The host loop: ``dexjax.train(cfg)``.
+
+It validates the config (before anything compiles), builds the env and the train step, and
+runs ``jit(lax.scan(train_step, length=chunk), donate_argnums=0)`` chunks. Between chunks
+only, it logs (CSV, JSONL, TensorBoard, progress bar), evaluates on fixed goals, renders a
+video now and then, and checkpoints the whole ``TrainState`` with orbax. ``resume=run_dir``
+continues a run where its last valid checkpoint left it; the continuation is bit-identical
+to an uninterrupted run on the same machine.
+
+The budget ``train.total_env_steps`` is rounded up to whole chunks
+(``chunk_length * num_envs`` env steps each), so every chunk is one compiled program.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dexjax import envs
+from dexjax.config import Config
+from dexjax.envs.wrappers import AutoReset
+from dexjax.train import evaluate as ev
+from dexjax.train import step as step_lib
+from dexjax.train.state import TrainState, unstack_seed
+
+
+@dataclasses.dataclass
+class TrainResult:
+    """What ``dexjax.train`` returns.
+
+    Attributes:
+      state: the final ``TrainState`` (host may keep training it with ``run_chunk``).
+      history: one dict of scalar metrics per chunk (``env_steps``, train and eval metrics).
+      run_dir: the run folder (config, metrics, checkpoints, plots, videos).
+      random_return: mean evaluation return of the uniform random policy on the same goals.
+    """
+
+    state: Any
+    history: list[dict[str, float]]
+    run_dir: Path
+    random_return: float
+
+
+class NonFiniteError(RuntimeError):
+    """Raised when a chunk produced non-finite losses or parameters (nothing is saved)."""
+
+
+def _make_run_dir(cfg: Config, resume: str | None) -> Path:
+    if resume is not None:
+        run_dir = Path(resume)
+        if not (run_dir / "config.json").exists():
+            raise FileNotFoundError(f"resume={resume!r}: no config.json in that folder; "
+                                    "pass the run folder that dexjax.train created")
+        return run_dir
+    name = cfg.train.run_name or time.strftime("%Y%m%d-%H%M%S")
+    run_dir = Path(cfg.train.run_dir) / name
+    run_dir.mkdir(parents=True, exist_ok=True)
+    return run_dir
+
+
+def reduce_chunk(metrics: dict[str, jax.Array]) -> dict[str, float]:
+    """Chunk metrics ``[T, S, ...]`` -> scalars: means, except counts (summed) and the episode
+    return (sum of finished returns / finished episodes)."""
+    m = {k: np.asarray(v) for k, v in metrics.items()}
+    out: dict[str, float] = {}
+    done = m.pop("env/episodes_done").sum()
+    ret_sum = m.pop("env/episode_return_sum").sum()
+    out["train/episode_return"] = float(ret_sum / done) if done > 0 else float("nan")
+    out["train/episodes"] = float(done)
+    rounds = m.get("hvat/rounds")
+    for k, v in m.items():
+        if k in ("env/nonfinite_resets", "env/sanitized_actions", "hvat/nonfinite",
+                 "hvat/rounds"):
+            out[k] = float(v.sum())
+        elif k.startswith("hvat/") and rounds is not None and k != "hvat/rounds":
+            # Average only over the steps where planning ran.
+            w = rounds.reshape(rounds.shape + (1,) * (v.ndim - rounds.ndim))
+            out[k] = float((v * w).sum() / max(w.sum(), 1.0))
+        else:
+            out[k] = float(v.mean())
+    return out
+
+
+def _check_finite(state: TrainState, chunk_metrics: dict[str, float], chunk: int) -> None:
+    bad = [k for k, v in chunk_metrics.items()
+           if k.startswith(("agent/", "dynamics/")) and not math.isfinite(v)]
+    leaves = jax.tree_util.tree_leaves_with_path(state.seeds.agent)
+    bad += [jax.tree_util.keystr(p) for p, x in leaves
+            if jnp.issubdtype(x.dtype, jnp.floating) and not bool(jnp.isfinite(x).all())]
+    if bad:
+        raise NonFiniteError(f"chunk {chunk}: non-finite values in {bad[:8]}; the run stops "
+                             "here and the last checkpoint stays the previous valid one")
+
+
+def train(cfg: Config, resume: str | None = None) -> TrainResult:
+    """Trains ``cfg`` (validated first) and returns a ``TrainResult``.
+
+    Args:
+      cfg: the whole configuration; ``cfg.validate()`` runs before anything compiles.
+      resume: a run folder written by an earlier call; training continues from its last
+        valid checkpoint with the config stored there (``cfg`` must match it).
+    """
+    cfg.validate()
+    if cfg.train.agent == "ppo":
+        from dexjax.train.onpolicy import train_from_config
+
+        return train_from_config(cfg)
+    from dexjax.checkpoint import Checkpointer
+    from dexjax.logging import RunLogger, plot_learning_curve, read_jsonl
+
+    run_dir = _make_run_dir(cfg, resume)
+    if resume is not None:
+        stored = Config.from_json((run_dir / "config.json").read_text())
+        if stored != cfg:
+            raise ValueError(f"resume={resume!r}: the config differs from the stored one; "
+                             "resume with Config.from_json(open(run_dir/'config.json').read())")
+    (run_dir / "config.json").write_text(cfg.to_json())
+
+    t = cfg.train
+    env = AutoReset(envs.make(cfg.env.task, cfg=cfg.env))
+    eval_env = envs.make(cfg.env.task, cfg=cfg.env)
+    init, train_step = step_lib.make(cfg, env)
+    agent = step_lib.make_agent(cfg, env.observation_size, env.action_size)
+    evaluate, evaluate_random = ev.make_evaluator(eval_env, agent, t.eval_episodes,
+                                                  t.eval_episode_length, t.seed)
+
+    state = jax.jit(init)(jax.random.PRNGKey(t.seed))
+    steps_per_chunk = t.chunk_length * t.num_envs
+    num_chunks = -(-t.total_env_steps // steps_per_chunk)
+    ckpt = Checkpointer(run_dir / "checkpoints", max_to_keep=t.max_checkpoints)
+    history: list[dict[str, float]] = []
+    start_chunk = 0
+    if resume is not None and ckpt.latest_step() is not None:
+        state, _, extra = ckpt.restore(state)
+        start_chunk = int(extra["chunk"])
+        history = [h for h in read_jsonl(run_dir / "metrics.jsonl")
+                   if h.get("chunk", 0) < start_chunk]
+
+    random_return = float(jnp.mean(evaluate_random()["return"]))
+    logger = RunLogger(run_dir, tensorboard=t.tensorboard,
+                       progress_total=num_chunks * steps_per_chunk if t.progress else None,
+                       append=resume is not None)
+    try:
+        for chunk in range(start_chunk, num_chunks):
+            t0 = time.perf_counter()
+            state, metrics = step_lib.run_chunk(state, train_step, t.chunk_length)
+            row = reduce_chunk(metrics)
+            jax.block_until_ready(state)
+            dt = time.perf_counter() - t0
+            _check_finite(state, row, chunk)
+            env_steps = (chunk + 1) * steps_per_chunk
+            row.update({"chunk": chunk, "env_steps": env_steps,
+                        "train/env_steps_per_s": steps_per_chunk * t.num_seeds / dt,
+                        "train/chunk_seconds": dt, "eval/random_return": random_return})
+            last = chunk == num_chunks - 1
+            if (chunk + 1) % t.eval_every == 0 or last:
+                row.update(ev.summarize(evaluate(state.seeds.agent)))
+            if t.video_every and ((chunk + 1) % t.video_every == 0 or last):
+                _write_video(cfg, eval_env, agent, state, run_dir / "videos" / f"{env_steps}.gif")
+            history.append(row)
+            logger.log(env_steps, row)
+            logger.progress(env_steps, {"return": row.get("eval/return",
+                                                          row["train/episode_return"])})
+            if t.checkpoint_every and ((chunk + 1) % t.checkpoint_every == 0 or last):
+                ckpt.save(chunk + 1, state, cfg.to_json(), {"chunk": chunk + 1})
+    finally:
+        logger.close()
+    if history:
+        keys = [k for k in ("eval/return", "train/episode_return", "eval/random_return")
+                if k in history[-1]]
+        plot_learning_curve(history, "env_steps", keys, run_dir / "learning_curve.png")
+    (run_dir / "summary.json").write_text(json.dumps(history[-1] if history else {}, indent=2))
+    return TrainResult(state=state, history=history, run_dir=run_dir,
+                       random_return=random_return)
+
+
+def _write_video(cfg: Config, env, agent, state: TrainState, path: Path) -> None:
+    """Renders one deterministic evaluation episode of seed 0 to ``path`` (GIF)."""
+    from dexjax.envs import render
+
+    episode = ev.make_episode(env, cfg.train.eval_episode_length,
+                              lambda st, obs, k: agent.act(st, obs, k, True),
+                              with_trajectory=True)
+    keys = ev.eval_keys(cfg.train.seed, 1)
+    _, traj = jax.jit(episode)(unstack_seed(state.seeds.agent, 0), keys[0], keys[0])
+    try:
+        frames = render.render(env, traj)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        render.write_video(frames, path, fps=int(round(1.0 / cfg.env.ctrl_dt)))
+    except Exception as e:  # rendering must never kill a training run
+        print(f"[dexjax] video skipped: {e}")

@@ -1,0 +1,256 @@
+"""One jitted train step of HVAT-SAC (paper Table 4, Fig. 1), built by a factory.
+
+``make(cfg, env)`` returns ``(init, train_step)``:
+
+* ``init(key) -> TrainState``
+* ``train_step(state) -> (state, metrics)``, pure, jittable, scannable:
+
+  1. act with the actor in ``N`` vmapped envs (uniform random during warm-up) and store the
+     transitions in the real buffer (final observations kept, so truncation bootstraps);
+  2. ``K`` agent gradient steps on mixed real / HVAT minibatches (one ``lax.scan`` inside
+     the agent's ``update``);
+  3. every ``M`` steps, a round of dynamics-ensemble updates (generator + discriminator);
+  4. every ``P`` steps, HVAT generation: start states and goals from the real buffer (goals
+     re-sampled), an initial trajectory from the current policy rolled out in the model, a
+     vmapped iLQR on the ensemble-mean model, and the planned transitions with the model's
+     confidence written to the HVAT buffer.
+
+Steps 2-4 sit under ``lax.cond`` on the shared step counter, so the step never retraces and
+skipped work costs nothing. Every piece is written for one seed and vmapped over seeds.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from dexjax import dynamics as dyn
+from dexjax import planner, replay
+from dexjax.config import Config
+from dexjax.train.state import SeedState, TrainState, example_transition, hvat_capacity
+from dexjax.types import Transition
+
+
+class Agent(NamedTuple):
+    """The agent interface the off-policy train step needs (SAC or DDPG)."""
+
+    init: Callable[[jax.Array], Any]
+    update: Callable[..., tuple[Any, dict]]  # (state, real [G,B], hvat [G,B] | None, key, valid)
+    act: Callable[..., jax.Array]  # (state, obs, key, deterministic) -> action
+    update_normalizer: Callable[[Any, jax.Array], Any]
+    policy_params: Callable[[Any], Any]
+    policy_apply: Callable[..., jax.Array]  # (policy_params, obs, key, deterministic)
+
+
+def make_agent(cfg: Config, obs_size: int, action_size: int) -> Agent:
+    """Builds the agent adapter for ``cfg.train.agent``."""
+    if cfg.train.agent == "sac":
+        from dexjax.agents import sac
+
+        return Agent(
+            init=lambda key: sac.init(key, cfg.sac, obs_size, action_size),
+            update=lambda st, real, hv, key, valid: sac.update(st, real, hv, key,
+                                                               hvat_valid=valid),
+            act=sac.act,
+            update_normalizer=sac.update_normalizer,
+            policy_params=sac.policy_params,
+            policy_apply=sac.policy_apply,
+        )
+    if cfg.train.agent == "ddpg":
+        from dexjax.agents import ddpg
+
+        return Agent(
+            init=lambda key: ddpg.init(key, cfg.ddpg, obs_size, action_size),
+            update=lambda st, real, hv, key, valid: ddpg.update(st, real, key),
+            act=ddpg.act,
+            update_normalizer=getattr(ddpg, "update_normalizer", lambda st, obs: st),
+            policy_params=lambda st: st,
+            policy_apply=lambda st, obs, key, deterministic=True: ddpg.act(st, obs, key, True),
+        )
+    raise ValueError(f"train.agent={cfg.train.agent!r} has no off-policy train step; "
+                     "on-policy agents run through dexjax.train.onpolicy")
+
+
+def _cond_or_zeros(pred: jax.Array, fn: Callable, *args):
+    """``lax.cond(pred, fn, skip, *args)`` where ``fn(*args) -> (args[0]', metrics)`` and the
+    skipped branch returns ``args[0]`` unchanged with zero metrics of the same structure."""
+    _, metrics_shape = jax.eval_shape(fn, *args)
+
+    def skip(*a):
+        return a[0], jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), metrics_shape)
+
+    return jax.lax.cond(pred, fn, skip, *args)
+
+
+def make(cfg: Config, env) -> tuple[Callable, Callable]:
+    """Returns ``(init, train_step)`` for ``cfg`` on the auto-reset ``env`` (see module doc)."""
+    t, S, N = cfg.train, cfg.train.num_seeds, cfg.train.num_envs
+    agent = make_agent(cfg, env.observation_size, env.action_size)
+    example = example_transition(env)
+    sac_batch = cfg.sac.batch_size
+    hvat_frac = cfg.replay.hvat_fraction if t.hvat else 0.0
+    H = cfg.planner.horizon
+    use_model = t.hvat
+
+    # ------------------------------------------------------------------ init
+    def init_seed(key: jax.Array) -> SeedState:
+        k_env, k_agent, k_dyn, k_next = jax.random.split(key, 4)
+        env_state = jax.vmap(env.reset)(jax.random.split(k_env, N))
+        dyn_state = (dyn.init(k_dyn, cfg.dynamics, env.state_size, env.action_size)
+                     if use_model else None)
+        return SeedState(
+            env=env_state,
+            real=replay.init(cfg.replay.capacity, example),
+            hvat=replay.init(hvat_capacity(cfg), example),
+            agent=agent.init(k_agent),
+            dynamics=dyn_state,
+            key=k_next,
+            episode_return=jnp.zeros((N,), jnp.float32),
+        )
+
+    def init(key: jax.Array) -> TrainState:
+        seeds = jax.vmap(init_seed)(jax.random.split(key, S))
+        return TrainState(step=jnp.zeros((), jnp.int32), seeds=seeds)
+
+    # ------------------------------------------------------------------ 1. act and store
+    def act_seed(ss: SeedState, warm: jax.Array):
+        key, k_act, k_rand = jax.random.split(ss.key, 3)
+        obs = ss.env.obs
+        policy_a = jax.vmap(lambda o, k: agent.act(ss.agent, o, k, False))(
+            obs, jax.random.split(k_act, N))
+        random_a = jax.random.uniform(k_rand, policy_a.shape, minval=-1.0, maxval=1.0)
+        action = jnp.where(warm, random_a, policy_a)
+        nxt = jax.vmap(env.step)(ss.env, action)
+        done = jnp.maximum(nxt.terminated, nxt.truncated)
+        tr = Transition(obs=obs, action=action, reward=nxt.reward,
+                        next_obs=nxt.info["final_obs"], terminated=nxt.terminated,
+                        truncated=nxt.truncated, s=ss.env.s, next_s=nxt.info["final_s"],
+                        goal=ss.env.goal, conf=jnp.ones((N,), jnp.float32))
+        ret = ss.episode_return + nxt.reward
+        metrics = {
+            "env/reward": nxt.reward.mean(),
+            "env/episodes_done": done.sum(),
+            "env/episode_return_sum": (ret * done).sum(),
+            "env/distance": nxt.metrics["distance"].mean(),
+            "env/nonfinite_resets": nxt.metrics.get("nonfinite_resets", jnp.zeros(N)).sum(),
+            "env/sanitized_actions": nxt.metrics.get("sanitized_actions", jnp.zeros(N)).sum(),
+        }
+        ss = ss.replace(env=nxt, real=replay.add(ss.real, tr),
+                        agent=agent.update_normalizer(ss.agent, obs), key=key,
+                        episode_return=ret * (1.0 - done))
+        return ss, metrics
+
+    # ------------------------------------------------------------------ 2. agent updates
+    def agent_seed(ss: SeedState):
+        key, k_sample, k_update = jax.random.split(ss.key, 3)
+        ks = jax.random.split(k_sample, t.sac_updates_per_step)
+        if hvat_frac > 0.0:
+            real, hv, valid = jax.vmap(
+                lambda k: replay.sample_mixed(ss.real, ss.hvat, k, sac_batch, hvat_frac))(ks)
+        else:
+            real = jax.vmap(lambda k: replay.sample(ss.real, k, sac_batch))(ks)
+            hv, valid = None, jnp.zeros((t.sac_updates_per_step,))
+        new_agent, metrics = agent.update(ss.agent, real, hv, k_update, valid)
+        return ss.replace(agent=new_agent, key=key), metrics
+
+    # ------------------------------------------------------------------ 3. model updates
+    def model_seed(ss: SeedState):
+        key, k_round = jax.random.split(ss.key)
+
+        def one(d, k):
+            k_s, k_u = jax.random.split(k)
+            batch = replay.sample(ss.real, k_s, cfg.dynamics.batch_size)
+            return dyn.update(d, batch, k_u)
+
+        d, metrics = jax.lax.scan(one, ss.dynamics,
+                                  jax.random.split(k_round, t.model_updates_per_round))
+        metrics = jax.tree.map(lambda m: m[-1], metrics)
+        return ss.replace(dynamics=d, key=key), metrics
+
+    # ------------------------------------------------------------------ 4. HVAT planning
+    def hvat_cost(goal, x, u, t_):
+        return env.cost(x, u, goal)
+
+    def plan_seed(ss: SeedState):
+        key, k_start, k_goal, k_pol = jax.random.split(ss.key, 4)
+        B = t.plan_batch
+        start = replay.sample(ss.real, k_start, B)
+        goals = jax.vmap(env.sample_goal)(jax.random.split(k_goal, B))
+        params = ss.dynamics.params
+        pol_params = agent.policy_params(ss.agent)
+
+        def policy_fn(pp, x, k, goal):
+            return agent.policy_apply(pp, env.obs(x, goal), k, False)
+
+        def solve(x0, goal, k):
+            _, U0 = planner.policy_rollout(dyn.predict, params,
+                                           lambda pp, x, kk: policy_fn(pp, x, kk, goal),
+                                           pol_params, x0, H, k)
+            X, U, info = planner.ilqr(dyn.predict, hvat_cost, x0, U0, cfg.planner,
+                                      dyn_params=params, cost_params=goal)
+            return X, jnp.clip(U, -1.0, 1.0), info
+
+        X, U, info = jax.vmap(solve)(start.s, goals, jax.random.split(k_pol, B))
+        # Re-roll the clipped plan in the model, so stored (s, a, s') are consistent.
+        X = jax.vmap(lambda x0, u: planner.rollout(dyn.predict, params, x0, u))(X[:, 0], U)
+        s, s_next = X[:, :-1], X[:, 1:]
+        g = jnp.broadcast_to(goals[:, None], (B, H, goals.shape[-1]))
+        flat = lambda x: x.reshape((B * H,) + x.shape[2:])
+        s, s_next, a, g = flat(s), flat(s_next), flat(U), flat(g)
+        conf = jax.vmap(lambda x, u: dyn.confidence(params, x, u))(s, a)
+        reward = -jax.vmap(env.cost)(s_next, a, g)
+        finite = (jnp.isfinite(s_next).all(-1) & jnp.isfinite(reward) & jnp.isfinite(conf))
+        zeros = jnp.zeros((B * H,), jnp.float32)
+        tr = Transition(obs=jax.vmap(env.obs)(s, g), action=a,
+                        reward=jnp.where(finite, reward, 0.0),
+                        next_obs=jax.vmap(env.obs)(jnp.where(finite[:, None], s_next, s), g),
+                        terminated=zeros, truncated=zeros, s=s,
+                        next_s=jnp.where(finite[:, None], s_next, s), goal=g,
+                        conf=jnp.where(finite, conf, 0.0))  # a non-finite plan weighs 0
+        metrics = {
+            "hvat/cost_initial": info.cost_initial.mean(),
+            "hvat/cost_final": info.cost_final.mean(),
+            "hvat/iterations": info.iterations.astype(jnp.float32).mean(),
+            "hvat/mu": info.mu.mean(),
+            "hvat/conf_mean": tr.conf.mean(),
+            "hvat/reward_mean": tr.reward.mean(),
+            "hvat/nonfinite": (1.0 - finite).sum(),
+        }
+        return ss.replace(hvat=replay.add(ss.hvat, tr), key=key), metrics
+
+    # ------------------------------------------------------------------ the step
+    warmup_train_steps = -(-t.warmup_steps // N)
+    min_fill = max(sac_batch, cfg.dynamics.batch_size if use_model else 0)
+
+    def train_step(ts: TrainState):
+        step = ts.step
+        warm = step < warmup_train_steps
+        seeds, m_act = jax.vmap(act_seed, in_axes=(0, None))(ts.seeds, warm)
+        filled = (step + 1) * N >= min_fill
+        learning = jnp.logical_and(~warm, filled)
+        metrics = dict(m_act)
+        if use_model:
+            do_model = jnp.logical_and(learning, step % t.model_update_every == 0)
+            seeds, m_dyn = _cond_or_zeros(do_model, jax.vmap(model_seed), seeds)
+            metrics.update({f"dynamics/{k}": v for k, v in m_dyn.items()})
+            # Plan only once the model has had at least one round.
+            do_plan = jnp.logical_and(learning, step % t.plan_every == 0)
+            do_plan = jnp.logical_and(do_plan, seeds.dynamics.step.max() > 0)
+            seeds, m_plan = _cond_or_zeros(do_plan, jax.vmap(plan_seed), seeds)
+            metrics.update(m_plan)
+            metrics["hvat/rounds"] = do_plan.astype(jnp.float32) * jnp.ones((S,))
+        seeds, m_agent = _cond_or_zeros(learning, jax.vmap(agent_seed), seeds)
+        metrics.update({f"agent/{k}": v for k, v in m_agent.items()})
+        metrics["train/learning"] = learning.astype(jnp.float32) * jnp.ones((S,))
+        return TrainState(step=step + 1, seeds=seeds), metrics
+
+    return init, train_step
+
+
+@functools.partial(jax.jit, static_argnames=("train_step", "length"), donate_argnums=0)
+def run_chunk(state: TrainState, train_step: Callable, length: int):
+    """``length`` train steps fused in one ``lax.scan``; metrics stacked ``[length, S, ...]``."""
+    return jax.lax.scan(lambda s, _: train_step(s), state, None, length=length)
