@@ -1,0 +1,117 @@
+"""Losses of the improved SAC (Section 2.5, eqs. 19-28) as pure functions.
+
+Every loss is ``(params, batch, key, **context) -> (loss, aux)``: ``params`` are the
+parameters being differentiated, ``context`` the (static or non-differentiated) rest.
+Targets sit under ``jax.lax.stop_gradient``.
+
+One ``LossBatch`` carries real and HVAT rows concatenated, with per-row flags. **Combination
+rule** (one weighted mean over the concatenated batch)::
+
+    J = sum_i w_i * l_i / sum_i m_i,     m_i = 1 (real) or hvat_valid (HVAT)
+
+where ``l_i`` is the per-sample loss and ``w_i = m_i`` except in the critic on HVAT rows,
+``w_i = m_i * conf_i`` (eq. 20). This equals the sum of the real and the HVAT means weighted
+by their batch shares ``B_r / B`` and ``B_h / B``. Consequences: with ``conf = 1`` on every HVAT
+row eq. 20 is exactly the plain critic loss on the concatenated batch; ``conf = 0`` removes that
+sample's gradient but not its place in the denominator (``sum(w * err^2) / B``, as written in
+eq. 20's expectation); ``hvat_valid = 0`` (empty HVAT buffer) removes the HVAT rows entirely
+and the loss is the plain-SAC loss on the real rows alone.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from dexjax.agents.sac.networks import Networks, sample_tanh_gaussian
+
+sg = jax.lax.stop_gradient
+
+
+class LossBatch(NamedTuple):
+    """Real + HVAT rows, observations already normalised. All leading ``[B]``.
+
+    Attributes:
+      obs, next_obs: ``[B, o]``; action: ``[B, a]``; reward, terminated: ``[B]``.
+      hvat: ``[B]`` 1.0 on HVAT rows (selects eq. 22's value target), 0.0 on real rows.
+      mask: ``[B]`` 1.0 on real rows, ``hvat_valid`` on HVAT rows.
+      critic_weight: ``[B]`` ``mask * conf`` on HVAT rows when confidence weighting is on,
+        else ``mask`` (eq. 20).
+    """
+
+    obs: jax.Array
+    action: jax.Array
+    reward: jax.Array
+    next_obs: jax.Array
+    terminated: jax.Array
+    hvat: jax.Array
+    mask: jax.Array
+    critic_weight: jax.Array
+
+
+def _weighted_mean(w: jax.Array, x: jax.Array, mask: jax.Array) -> jax.Array:
+    return jnp.sum(w * x) / jnp.maximum(jnp.sum(mask), 1.0)
+
+
+def critic_loss(critic_params, batch: LossBatch, key, *, target_value_params,
+                networks: Networks, reward_scale: float, discount: float):
+    """Twin-Q critic loss, eqs. 19 (real) and 20 (HVAT, weighted by ``conf``).
+
+    ``Q_hat = reward_scale * r + discount * (1 - terminated) * V_target(s')`` (SAC-v1; truncated
+    rows bootstrap, terminated ones do not). Per sample ``l = 1/2 (Q1 - Q_hat)^2 +
+    1/2 (Q2 - Q_hat)^2``, combined with ``critic_weight`` (module docstring).
+    """
+    del key
+    v_next = networks.value(target_value_params, batch.next_obs)
+    q_hat = sg(reward_scale * batch.reward + discount * (1.0 - batch.terminated) * v_next)
+    q = networks.critic(critic_params, batch.obs, batch.action)  # [B, 2]
+    err2 = jnp.sum(0.5 * (q - q_hat[:, None]) ** 2, axis=-1)
+    loss = _weighted_mean(batch.critic_weight, err2, batch.mask)
+    return loss, {"q1": jnp.mean(q[:, 0]), "q_target": jnp.mean(q_hat)}
+
+
+def value_loss(value_params, batch: LossBatch, key, *, actor_params, critic_params,
+               log_alpha, networks: Networks):
+    """Value loss: SAC-v1 target on real rows, eq. 22 on HVAT rows.
+
+    Real: ``V_hat = min Q(s, a') - alpha log pi(a'|s)``, ``a' ~ pi``;
+    HVAT: ``V_hat = 1/2 (min Q(s, a') + min Q(s, a_hvat)) - alpha log pi(a'|s)``.
+    ``l = 1/2 (V(s) - V_hat)^2``.
+    """
+    alpha = jnp.exp(log_alpha)
+    mean, log_std = networks.actor(actor_params, batch.obs)
+    a_pi, log_pi = sample_tanh_gaussian(mean, log_std, key)
+    q_pi = jnp.min(networks.critic(critic_params, batch.obs, a_pi), axis=-1)
+    q_data = jnp.min(networks.critic(critic_params, batch.obs, batch.action), axis=-1)
+    q_mix = jnp.where(batch.hvat > 0, 0.5 * (q_pi + q_data), q_pi)
+    v_hat = sg(q_mix - alpha * log_pi)
+    v = networks.value(value_params, batch.obs)
+    loss = _weighted_mean(batch.mask, 0.5 * (v - v_hat) ** 2, batch.mask)
+    return loss, {"v": jnp.mean(v), "v_target": jnp.mean(v_hat)}
+
+
+def actor_loss(actor_params, batch: LossBatch, key, *, critic_params, log_alpha,
+               networks: Networks):
+    """Actor loss, eq. 28 with temperature: ``alpha log pi(a|s) - min Q(s, a)``, ``a`` from the
+    reparameterised eq. 27, over the states of real and HVAT rows.
+
+    Returns aux ``log_pi`` ``[B]`` (stop-gradient) for the temperature loss.
+    """
+    alpha = sg(jnp.exp(log_alpha))
+    mean, log_std = networks.actor(actor_params, batch.obs)
+    a, log_pi = sample_tanh_gaussian(mean, log_std, key)
+    q = jnp.min(networks.critic(critic_params, batch.obs, a), axis=-1)
+    loss = _weighted_mean(batch.mask, alpha * log_pi - q, batch.mask)
+    entropy = -_weighted_mean(batch.mask, log_pi, batch.mask)
+    return loss, {"entropy": entropy, "log_pi": sg(log_pi)}
+
+
+def temperature_loss(log_alpha, batch: LossBatch, key, *, log_pi, target_entropy: float):
+    """SAC-v2 temperature loss ``-alpha * (log pi + target_entropy)`` (``log_pi`` fixed):
+    alpha grows while the policy's entropy is below the target."""
+    del key
+    alpha = jnp.exp(log_alpha)
+    loss = _weighted_mean(batch.mask, -alpha * sg(log_pi + target_entropy), batch.mask)
+    return loss, {"alpha": alpha}
