@@ -164,3 +164,15 @@ def test_structure_mismatch_is_clear(tmp_path):
     missing = state.replace(buffer={"obs": state.buffer["obs"], "ptr": state.buffer["ptr"]})
     with pytest.raises(checkpoint.CheckpointStructureError, match=r"buffer\['full'\]"):
         mgr.restore(missing)
+
+
+def test_orbax_read_error_also_falls_back(tmp_path):
+    """Files that match the manifest but that orbax cannot read still count as corrupt."""
+    mgr = checkpoint.Checkpointer(tmp_path)
+    mgr.save(1, make_state(seed=1), CONFIG, extra={"s": 1})
+    mgr.save(2, make_state(seed=2), CONFIG, extra={"s": 2})
+    _corrupt(mgr.step_dir(2), "truncate")
+    mgr._write_manifest(2)  # the manifest now agrees with the damaged files
+    assert mgr.restore(make_state())[2] == {"s": 1}
+    with pytest.raises(checkpoint.CheckpointCorruptError, match="step 2"):
+        mgr.restore(make_state(), step=2)
