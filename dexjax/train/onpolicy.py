@@ -1,0 +1,124 @@
+"""Host loop of the on-policy baselines (PPO / A2C / PG): ``jit(lax.scan)`` chunks of
+(rollout of ``T`` steps over ``N`` vmapped envs, one ``ppo.update``).
+
+Works on any env with the dexjax interface: ``env.reset(key) -> EnvState`` and
+``env.step(state, action) -> EnvState`` for one env (vmapped here), ``EnvState`` with ``obs``,
+``reward``, ``terminated``, ``truncated`` and an ``info`` dict, plus ``env.observation_size`` and
+``env.action_size``. The env must auto-reset (``dexjax.envs.wrappers.AutoReset``) and keep the
+pre-reset observation in ``info["final_obs"]`` on episode ends; without that key the returned
+``obs`` is used as the next observation (correct only for envs that never end).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dexjax.agents import ppo
+from dexjax.config import PPOConfig
+from dexjax.types import Array
+
+
+class Carry(NamedTuple):
+    """What the jitted chunk carries between iterations."""
+
+    agent: ppo.PPOState
+    env_state: Any
+    key: Array
+    episode_return: Array  # [N] running return of the current episode per env
+
+
+def _rollout(env, carry: Carry, length: int) -> tuple[Carry, ppo.Rollout, dict]:
+    """``length`` steps of all envs with the behaviour policy, as a ``Rollout [T, N, ...]``."""
+
+    def step(c: Carry, _):
+        key, k_act = jax.random.split(c.key)
+        obs = c.env_state.obs
+        action, log_prob, value = ppo.act(c.agent, obs, k_act)
+        nxt = jax.vmap(env.step)(c.env_state, ppo.env_action(action))
+        next_obs = nxt.info.get("final_obs", nxt.obs) if isinstance(nxt.info, dict) else nxt.obs
+        done = jnp.maximum(nxt.terminated, nxt.truncated).astype(jnp.float32)
+        ep_ret = c.episode_return + nxt.reward
+        row = ppo.Rollout(obs=obs, action=action, reward=nxt.reward,
+                          terminated=nxt.terminated.astype(jnp.float32),
+                          truncated=nxt.truncated.astype(jnp.float32), log_prob=log_prob,
+                          value=value, next_obs=next_obs)
+        ep = {"finished_return": jnp.sum(done * ep_ret), "finished": jnp.sum(done)}
+        return Carry(c.agent, nxt, key, ep_ret * (1.0 - done)), (row, ep)
+
+    carry, (rollout, ep) = jax.lax.scan(step, carry, None, length=length)
+    return carry, rollout, jax.tree_util.tree_map(jnp.sum, ep)
+
+
+def make_chunk(env, cfg: PPOConfig, num_iterations: int) -> Callable[[Carry], tuple]:
+    """``jit`` of ``num_iterations`` (rollout, update) iterations fused in one ``lax.scan``."""
+
+    def iteration(c: Carry, _):
+        c, rollout, ep = _rollout(env, c, cfg.rollout_length)
+        key, k_update = jax.random.split(c.key)
+        agent, metrics = ppo.update(c.agent, rollout, k_update)
+        metrics = {**metrics, **ep, "reward_mean": jnp.mean(rollout.reward)}
+        return c._replace(agent=agent, key=key), metrics
+
+    def chunk(c: Carry):
+        c, metrics = jax.lax.scan(iteration, c, None, length=num_iterations)
+        return c, metrics
+
+    return jax.jit(chunk)
+
+
+def train_onpolicy(env, cfg: PPOConfig, *, num_envs: int, total_env_steps: int, seed: int,
+                   eval_fn: Callable[[ppo.PPOState], dict] | None = None,
+                   updates_per_chunk: int = 10) -> tuple[ppo.PPOState, list[dict]]:
+    """Trains PPO / A2C / PG (``cfg.algorithm``) on ``num_envs`` vmapped copies of ``env``.
+
+    One iteration is ``cfg.rollout_length * num_envs`` env steps and one ``ppo.update``; the
+    budget gives ``max(1, total_env_steps // (T * N))`` iterations, run in jitted chunks of
+    ``updates_per_chunk`` (the last chunk may be shorter: one extra compile).
+
+    Args:
+      env: single env with the interface in the module docstring.
+      cfg: the ``ppo`` config section.
+      num_envs: N.
+      total_env_steps: budget, summed over envs.
+      seed: root PRNG seed (same seed -> same result).
+      eval_fn: called between chunks as ``eval_fn(agent_state) -> dict`` of floats.
+      updates_per_chunk: iterations fused in one jitted ``lax.scan``.
+
+    Returns:
+      ``(agent_state, history)``; one history row per chunk with ``env_steps``, ``updates``,
+      the chunk-mean metrics, ``episode_return`` (mean over episodes that finished in the
+      chunk, NaN if none), ``seconds`` and the ``eval_fn`` entries.
+    """
+    steps_per_iter = cfg.rollout_length * num_envs
+    num_iterations = max(1, total_env_steps // steps_per_iter)
+    key = jax.random.PRNGKey(seed)
+    k_agent, k_env, k_loop = jax.random.split(key, 3)
+    agent = ppo.init(k_agent, cfg, env.observation_size, env.action_size)
+    env_state = jax.jit(jax.vmap(env.reset))(jax.random.split(k_env, num_envs))
+    carry = Carry(agent, env_state, k_loop, jnp.zeros((num_envs,), jnp.float32))
+    chunks: dict[int, Callable] = {}
+    history: list[dict] = []
+    done_iters = 0
+    while done_iters < num_iterations:
+        n = min(updates_per_chunk, num_iterations - done_iters)
+        if n not in chunks:
+            chunks[n] = make_chunk(env, cfg, n)
+        t0 = time.perf_counter()
+        carry, metrics = chunks[n](carry)
+        metrics = jax.device_get(metrics)
+        done_iters += n
+        finished = float(np.sum(metrics.pop("finished")))
+        finished_return = float(np.sum(metrics.pop("finished_return")))
+        row = {k: float(np.mean(v)) for k, v in metrics.items()}
+        row.update(env_steps=done_iters * steps_per_iter, updates=done_iters,
+                   episode_return=finished_return / finished if finished else float("nan"),
+                   seconds=time.perf_counter() - t0)
+        if eval_fn is not None:
+            row.update({k: float(v) for k, v in eval_fn(carry.agent).items()})
+        history.append(row)
+    return carry.agent, history
