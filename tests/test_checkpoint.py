@@ -171,7 +171,8 @@ def test_orbax_read_error_also_falls_back(tmp_path):
     mgr = checkpoint.Checkpointer(tmp_path)
     mgr.save(1, make_state(seed=1), CONFIG, extra={"s": 1})
     mgr.save(2, make_state(seed=2), CONFIG, extra={"s": 2})
-    _corrupt(mgr.step_dir(2), "truncate")
+    for f in (mgr.step_dir(2) / "state").rglob("d/*"):  # ocdbt data files: orbax reads these
+        f.write_bytes(f.read_bytes()[:10])
     mgr._write_manifest(2)  # the manifest now agrees with the damaged files
     assert mgr.restore(make_state())[2] == {"s": 1}
     with pytest.raises(checkpoint.CheckpointCorruptError, match="step 2"):
