@@ -1,0 +1,231 @@
+"""GAN training of the dynamics ensemble (paper Section 2.1, eqs. 3-4; Table 2).
+
+Generator ``Dyn_theta`` (normalised ``Δs``) and discriminator ``Disc_eps`` (a logit; ``D =
+sigmoid(logit)``), both ``PolarNet``s, ES = 3 independent pairs trained in one vmapped step.
+
+Losses (per ensemble member, on its own bootstrap minibatch):
+
+* Generator, eq. 3: ``L_Dyn = mean[ χ log(1 - D(ŝ_{t+1})) ] + (1 - χ) mean ‖ε‖²/n`` with
+  ``ŝ_{t+1} = s_t + Dyn(s_t, a_t)`` and ``ε = norm(s_{t+1} - s_t) - Dyn_norm(s_t, a_t)`` the
+  error of the *normalised* ``Δs``. The paper writes ``‖·‖`` without saying which norm; we use
+  the squared L2 norm averaged over dimensions (the MSE): it is smooth at 0 (a plain norm has
+  a gradient of constant size, which keeps jittering around the optimum under Adam), it is
+  the usual regression loss for learned dynamics, and on normalised ``Δs`` every state
+  dimension weighs the same whatever its units. We keep the paper's saturating
+  ``log(1 - D)`` form (minimised, it drives ``D(ŝ) -> 1``); its gradient is small while the
+  discriminator confidently rejects ``ŝ``, but here the regression term carries the
+  generator, so the adversarial term is a correction, not the main signal. χ = 0 (a static
+  setting) removes the discriminator from the generator loss entirely: pure regression, the
+  no-GAN ablation of Fig. 9.
+* Discriminator: eq. 4 as printed feeds ``s_t`` as the real sample and asks to maximise; per
+  DESIGN.md note 2 we implement the text instead: binary cross-entropy with real ``s_{t+1}``
+  -> 1 and generated ``ŝ_{t+1}`` -> 0, ``L_Disc = -mean[log D(s_{t+1}) + log(1 - D(ŝ_{t+1}))]``,
+  with ``ŝ`` under ``stop_gradient``. Inputs are next states normalised with the state part of
+  the input statistics; the conditional variant (``DynamicsConfig.conditional_discriminator``)
+  also sees the normalised ``(s_t, a_t)``.
+
+Generator and discriminator step simultaneously (both gradients at the pre-step parameters).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from dexjax.config import DynamicsConfig
+from dexjax.dynamics.model import (DynamicsParams, Normalizer, member_delta_norm,
+                                   normalise_input, normalise_state, uncertainty)
+from dexjax.nets import PolarNet
+
+Array = jax.Array
+
+# u_ref: cumulative mean for the first 1/U_REF_RATE updates, then an EMA with this rate.
+U_REF_RATE = 0.01
+
+_TRACE_COUNT = [0]  # incremented each time ``_update`` is traced (tests: no retrace)
+
+
+def trace_count() -> int:
+    """How many times the update has been traced (compiled) in this process."""
+    return _TRACE_COUNT[0]
+
+
+@struct.dataclass
+class DynamicsState:
+    """Training state of the ensemble.
+
+    Attributes:
+      params: ``DynamicsParams`` (generators stacked ``[ES, ...]``, normaliser, ``u_ref``).
+      disc: discriminator parameters stacked ``[ES, ...]``.
+      gen_opt, disc_opt: AdamW states of generators and discriminators (stacked).
+      step: ``[]`` int32 number of updates done.
+      cfg: the static ``DynamicsConfig``.
+      disc_def: the discriminator's ``PolarNet`` (static).
+    """
+
+    params: DynamicsParams
+    disc: Any
+    gen_opt: optax.OptState
+    disc_opt: optax.OptState
+    step: Array
+    cfg: DynamicsConfig = struct.field(pytree_node=False)
+    disc_def: PolarNet = struct.field(pytree_node=False)
+
+
+def make_optimizers(cfg: DynamicsConfig) -> tuple[optax.GradientTransformation,
+                                                  optax.GradientTransformation]:
+    """The generator's and discriminator's optimisers (Table 2: AdamW, lr 1e-4, wd 1e-4)."""
+
+    def tx():
+        return optax.chain(optax.adamw(cfg.learning_rate, weight_decay=cfg.weight_decay))
+
+    return tx(), tx()
+
+
+def make_nets(cfg: DynamicsConfig, state_size: int) -> tuple[PolarNet, PolarNet]:
+    """Generator (``out_size = n``) and discriminator (``out_size = 1``) definitions."""
+    kw = dict(num_polar_layers=cfg.num_polar_layers, channels=cfg.polar_channels,
+              hidden=cfg.hidden_size, num_mapping_layers=cfg.num_mapping_layers)
+    return PolarNet(out_size=state_size, **kw), PolarNet(out_size=1, **kw)
+
+
+def init(key: Array, cfg: DynamicsConfig, state_size: int, action_size: int) -> DynamicsState:
+    """Initialises ES generator/discriminator pairs (independent keys) and their optimisers."""
+    gen_def, disc_def = make_nets(cfg, state_size)
+    k_gen, k_disc = jax.random.split(key)
+    es = cfg.ensemble_size
+    d_in = state_size + action_size
+    d_disc = state_size + (d_in if cfg.conditional_discriminator else 0)
+    gen = jax.vmap(lambda k: gen_def.init(k, jnp.zeros(d_in)))(jax.random.split(k_gen, es))
+    disc = jax.vmap(lambda k: disc_def.init(k, jnp.zeros(d_disc)))(jax.random.split(k_disc, es))
+    gen_tx, disc_tx = make_optimizers(cfg)
+    params = DynamicsParams(gen=gen, norm=Normalizer.identity(state_size, action_size),
+                            u_ref=jnp.zeros(()), gen_def=gen_def, state_size=state_size,
+                            action_size=action_size)
+    return DynamicsState(params=params, disc=disc, gen_opt=jax.vmap(gen_tx.init)(gen),
+                         disc_opt=jax.vmap(disc_tx.init)(disc), step=jnp.zeros((), jnp.int32),
+                         cfg=cfg, disc_def=disc_def)
+
+
+# ------------------------------------------------------------------------------------ losses
+
+
+def generator_objective(logit_fake: Array, dn_pred: Array, dn_true: Array, chi: float) -> Array:
+    """Eq. 3 from its pieces: ``χ mean log(1 - sigmoid(logit_fake)) + (1-χ) mean (dn_true -
+    dn_pred)²``. ``logit_fake [B]`` (ignored when ``chi == 0``), ``dn_* [B, n]`` -> ``[]``."""
+    reg = jnp.mean((dn_true - dn_pred) ** 2)
+    if chi == 0.0:  # static: the no-GAN ablation never touches the discriminator
+        return reg
+    adv = jnp.mean(jax.nn.log_sigmoid(-logit_fake))  # log(1 - D), stable
+    return chi * adv + (1.0 - chi) * reg
+
+
+def discriminator_objective(logit_real: Array, logit_fake: Array) -> Array:
+    """BCE (DESIGN.md note 2): ``-mean[log D(real) + log(1 - D(fake))]``; ``[B]``, ``[B]`` -> ``[]``."""
+    return -jnp.mean(jax.nn.log_sigmoid(logit_real) + jax.nn.log_sigmoid(-logit_fake))
+
+
+def _disc_logit(disc_def: PolarNet, disc_p: Any, norm: Normalizer, s_next: Array, s: Array,
+                a: Array, conditional: bool) -> Array:
+    x = normalise_state(norm, s_next)
+    if conditional:
+        x = jnp.concatenate([x, normalise_input(norm, s, a)], -1)
+    return disc_def.apply(disc_p, x)[..., 0]
+
+
+def generator_loss(gen_p: Any, disc_p: Any, batch: tuple[Array, Array, Array], norm: Normalizer,
+                   gen_def: PolarNet, disc_def: PolarNet, cfg: DynamicsConfig
+                   ) -> tuple[Array, dict[str, Array]]:
+    """Eq. 3 for one member. ``batch = (s [B, n], a [B, m], s_next [B, n])``.
+
+    Returns ``(loss, aux)``; ``aux["s_hat"]`` is ``ŝ_{t+1} [B, n]`` (for the discriminator).
+    """
+    s, a, s1 = batch
+    dn_pred = member_delta_norm(gen_def, gen_p, norm, s, a)
+    dn_true = jax.lax.stop_gradient((s1 - s - norm.out_mean) / norm.out_std)
+    s_hat = s + dn_pred * norm.out_std + norm.out_mean
+    if cfg.chi == 0.0:
+        logit_fake = jnp.zeros(s.shape[0])
+    else:
+        logit_fake = _disc_logit(disc_def, disc_p, norm, s_hat, s, a,
+                                 cfg.conditional_discriminator)
+    loss = generator_objective(logit_fake, dn_pred, dn_true, cfg.chi)
+    aux = {"reg_loss": jnp.mean((dn_true - dn_pred) ** 2), "s_hat": s_hat}
+    return loss, aux
+
+
+def discriminator_loss(disc_p: Any, s_hat: Array, batch: tuple[Array, Array, Array],
+                       norm: Normalizer, disc_def: PolarNet, cfg: DynamicsConfig
+                       ) -> tuple[Array, dict[str, Array]]:
+    """BCE for one member: real ``s_next`` -> 1, generated ``s_hat`` (stop-gradient) -> 0."""
+    s, a, s1 = batch
+    s_hat = jax.lax.stop_gradient(s_hat)
+    cond = cfg.conditional_discriminator
+    l_real = _disc_logit(disc_def, disc_p, norm, s1, s, a, cond)
+    l_fake = _disc_logit(disc_def, disc_p, norm, s_hat, s, a, cond)
+    aux = {"d_real": jnp.mean(jax.nn.sigmoid(l_real)), "d_fake": jnp.mean(jax.nn.sigmoid(l_fake))}
+    return discriminator_objective(l_real, l_fake), aux
+
+
+# ------------------------------------------------------------------------------------ update
+
+
+def _member_step(state: DynamicsState, norm: Normalizer, data: tuple[Array, Array, Array],
+                 gen_p, disc_p, gen_opt, disc_opt, key):
+    """One GAN step of one member on its own bootstrap resample of ``data``."""
+    cfg = state.cfg
+    gen_def, disc_def = state.params.gen_def, state.disc_def
+    gen_tx, disc_tx = make_optimizers(cfg)
+    idx = jax.random.randint(key, (cfg.batch_size,), 0, data[0].shape[0])
+    mb = tuple(x[idx] for x in data)
+    (g_loss, g_aux), g_grad = jax.value_and_grad(generator_loss, has_aux=True)(
+        gen_p, disc_p, mb, norm, gen_def, disc_def, cfg)
+    (d_loss, d_aux), d_grad = jax.value_and_grad(discriminator_loss, has_aux=True)(
+        disc_p, g_aux["s_hat"], mb, norm, disc_def, cfg)
+    g_upd, gen_opt = gen_tx.update(g_grad, gen_opt, gen_p)
+    d_upd, disc_opt = disc_tx.update(d_grad, disc_opt, disc_p)
+    metrics = {"gen_loss": g_loss, "reg_loss": g_aux["reg_loss"], "disc_loss": d_loss,
+               "d_real": d_aux["d_real"], "d_fake": d_aux["d_fake"]}
+    return (optax.apply_updates(gen_p, g_upd), optax.apply_updates(disc_p, d_upd), gen_opt,
+            disc_opt, metrics)
+
+
+@jax.jit
+def _update(state: DynamicsState, s: Array, a: Array, s1: Array, key: Array):
+    _TRACE_COUNT[0] += 1
+    p = state.params
+    norm = p.norm.update(jnp.concatenate([s, a], -1), s1 - s)
+    keys = jax.random.split(key, state.cfg.ensemble_size)
+    step_fn = lambda *xs: _member_step(state, norm, (s, a, s1), *xs)  # noqa: E731
+    gen, disc, gen_opt, disc_opt, m = jax.vmap(step_fn)(p.gen, state.disc, state.gen_opt,
+                                                       state.disc_opt, keys)
+    params = p.replace(gen=gen, norm=norm)
+    # Reference uncertainty: running mean of the batch-mean eq. 21 uncertainty.
+    u_batch = jnp.mean(jax.vmap(uncertainty, in_axes=(None, 0, 0))(params, s, a))
+    step = state.step + 1
+    w = jnp.maximum(1.0 / step.astype(jnp.float32), U_REF_RATE)
+    params = params.replace(u_ref=p.u_ref + w * (u_batch - p.u_ref))
+    metrics = {k: jnp.mean(v) for k, v in m.items()}
+    metrics.update(uncertainty=u_batch, u_ref=params.u_ref)
+    new = state.replace(params=params, disc=disc, gen_opt=gen_opt, disc_opt=disc_opt, step=step)
+    return new, metrics
+
+
+def update(state: DynamicsState, batch: Any, key: Array) -> tuple[DynamicsState, dict]:
+    """One GAN step (generator AND discriminator) of every member, vmapped over members.
+
+    Each member draws its own bootstrap resample (with replacement, ``cfg.batch_size`` rows) of
+    ``batch`` with its own subkey of ``key``. The normaliser is first merged with the whole
+    batch; ``u_ref`` is then updated from the new ensemble's uncertainty on the batch.
+    Jitted; only the fields ``s [B, n]``, ``action [B, m]``, ``next_s [B, n]`` of ``batch``
+    (e.g. a ``Transition``) are read, so any container type reuses the same compilation.
+
+    Returns:
+      ``(state, metrics)``; metrics (member means): gen_loss, reg_loss, disc_loss, d_real,
+      d_fake, uncertainty, u_ref.
+    """
+    return _update(state, batch.s, batch.action, batch.next_s, key)

@@ -1,0 +1,278 @@
+"""Tests of dexjax.dynamics (GAN-trained ensemble) and the polar layers of dexjax.nets.
+
+Tiny sizes (hidden 32, batch 64) on a synthetic linear system ``s' = A s + B a``; the trained
+state is shared by a module-scoped fixture so it compiles and trains once.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import pathlib
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dexjax import dynamics as dyn
+from dexjax.config import DynamicsConfig
+from dexjax.dynamics import gan
+from dexjax.nets import POLAR_INIT_STDDEV, PolarBlock, PolarNet
+from dexjax.types import Transition
+
+N, M = 4, 2
+CFG = DynamicsConfig(hidden_size=32, polar_channels=8, batch_size=64, learning_rate=1e-3)
+A_MAT = jnp.array([[0.95, 0.05, 0.0, 0.0], [0.0, 0.9, 0.1, 0.0],
+                   [0.0, 0.0, 0.95, 0.05], [0.05, 0.0, 0.0, 0.9]])
+B_MAT = jnp.array([[0.1, 0.0], [0.0, 0.1], [0.05, 0.05], [0.1, -0.1]])
+
+
+def true_step(s, a):
+    return A_MAT @ s + B_MAT @ a
+
+
+def make_batch(key, size=256, scale=1.0):
+    ks, ka = jax.random.split(key)
+    s = scale * jax.random.normal(ks, (size, N))
+    a = jax.random.uniform(ka, (size, M), minval=-1.0, maxval=1.0)
+    z = jnp.zeros(size)
+    return Transition(obs=s, action=a, reward=z, next_obs=s, terminated=z, truncated=z, s=s,
+                      next_s=jax.vmap(true_step)(s, a), goal=jnp.zeros((size, 1)), conf=z + 1)
+
+
+@pytest.fixture(scope="module")
+def data():
+    return make_batch(jax.random.key(0), 1024)
+
+
+@pytest.fixture(scope="module")
+def trained(data):
+    """400 updates, scanned, on the linear system."""
+    state = dyn.init(jax.random.key(1), CFG, N, M)
+
+    @jax.jit
+    def train(state, key):
+        def body(st, k):
+            st, m = dyn.update(st, data, k)
+            return st, m["reg_loss"]
+        return jax.lax.scan(body, state, jax.random.split(key, 400))
+
+    return train(state, jax.random.key(2))
+
+
+def test_polar_block_shapes_and_init():
+    x = jnp.ones((5, 7))
+    blk = PolarBlock(channels=16, hidden=8)
+    p = blk.init(jax.random.key(0), x)
+    assert blk.apply(p, x).shape == (5, 8)
+    assert p["params"]["conv"]["kernel"].shape == (1, 16)
+    big = PolarBlock(channels=4096, hidden=1).init(jax.random.key(1), x)
+    # literal reading of Section 2.1: variance sqrt(1/8)
+    assert abs(float(jnp.var(big["params"]["conv"]["kernel"])) - math.sqrt(1 / 8)) < 0.03
+    assert abs(POLAR_INIT_STDDEV**2 - math.sqrt(1 / 8)) < 1e-12
+    net = PolarNet(out_size=3, hidden=8, channels=4)
+    assert net.apply(net.init(jax.random.key(2), x), x).shape == (5, 3)
+
+
+def test_init_update_predict_shapes_finite(data):
+    state = dyn.init(jax.random.key(0), CFG, N, M)
+    for leaf in jax.tree.leaves(state.params.gen) + jax.tree.leaves(state.disc):
+        assert leaf.shape[0] == CFG.ensemble_size
+    state, metrics = dyn.update(state, data, jax.random.key(1))
+    assert all(np.isfinite(float(v)) for v in metrics.values())
+    assert int(state.step) == 1
+    p, s, a = state.params, data.s[0], data.action[0]
+    assert dyn.predict(p, s, a).shape == (N,)
+    assert dyn.predict_members(p, s, a).shape == (CFG.ensemble_size, N)
+    assert dyn.uncertainty(p, s, a).shape == ()
+    c = dyn.confidence(p, s, a)
+    assert c.shape == () and 0.0 <= float(c) <= 1.0
+    S = jnp.zeros((3, 6, N)); A = jnp.zeros((3, 5, M))
+    assert dyn.short_span_errors(p, S, A).shape == (3,)
+    assert dyn.long_span_errors(p, S, A).shape == (3,)
+
+
+def test_conditional_discriminator_runs(data):
+    cfg = dataclasses.replace(CFG, conditional_discriminator=True)
+    state = dyn.init(jax.random.key(0), cfg, N, M)
+    state, metrics = dyn.update(state, data, jax.random.key(1))
+    assert all(np.isfinite(float(v)) for v in metrics.values())
+
+
+def test_no_retrace_and_determinism(data):
+    state = dyn.init(jax.random.key(0), CFG, N, M)
+    s1, _ = dyn.update(state, data, jax.random.key(1))
+    n_traces = gan.trace_count()
+    s2, _ = dyn.update(s1, data, jax.random.key(2))
+    s2b, _ = dyn.update(s1, data, jax.random.key(2))
+    assert gan.trace_count() == n_traces
+    for x, y in zip(jax.tree.leaves(s2), jax.tree.leaves(s2b)):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_single_equals_vmapped(data):
+    state = dyn.init(jax.random.key(0), CFG, N, M)
+    state, _ = dyn.update(state, data, jax.random.key(1))
+    p = state.params
+    batched = jax.vmap(dyn.predict, in_axes=(None, 0, 0))(p, data.s[:4], data.action[:4])
+    for i in range(4):
+        np.testing.assert_allclose(batched[i], dyn.predict(p, data.s[i], data.action[i]),
+                                   rtol=1e-5, atol=1e-6)
+    # The vmapped ensemble update == each member stepped on its own with its own key.
+    key = jax.random.key(3)
+    new, _ = dyn.update(state, data, key)
+    norm = p.norm.update(jnp.concatenate([data.s, data.action], -1), data.next_s - data.s)
+    keys = jax.random.split(key, CFG.ensemble_size)
+    sel = lambda tree, i: jax.tree.map(lambda x: x[i], tree)  # noqa: E731
+    for i in range(CFG.ensemble_size):
+        g, d, _, _, _ = gan._member_step(state, norm, (data.s, data.action, data.next_s),
+                                         sel(p.gen, i), sel(state.disc, i),
+                                         sel(state.gen_opt, i), sel(state.disc_opt, i), keys[i])
+        for x, y in zip(jax.tree.leaves(g), jax.tree.leaves(sel(new.params.gen, i))):
+            np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-6)
+        for x, y in zip(jax.tree.leaves(d), jax.tree.leaves(sel(new.disc, i))):
+            np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-6)
+
+
+def test_hand_computed_losses():
+    # D = sigmoid(logit): logit 0 -> 1/2, logit ln 3 -> 3/4.
+    l3 = math.log(3.0)
+    logit_fake = jnp.array([0.0, l3])   # D(fake) = [1/2, 3/4]
+    logit_real = jnp.array([l3, 0.0])   # D(real) = [3/4, 1/2]
+    dn_true = jnp.array([[1.0, 0.0], [0.0, 2.0]])
+    dn_pred = jnp.zeros((2, 2))
+    # reg = mean of squared errors = (1 + 0 + 0 + 4) / 4 = 1.25
+    # adv = mean log(1 - D(fake)) = (ln 1/2 + ln 1/4) / 2 = -1.5 ln 2 = -1.039721
+    # L_Dyn = 0.4 * (-1.039721) + 0.6 * 1.25 = -0.415888 + 0.75 = 0.334112
+    g = dyn.generator_objective(logit_fake, dn_pred, dn_true, 0.4)
+    np.testing.assert_allclose(g, 0.4 * (-1.5 * math.log(2)) + 0.6 * 1.25, rtol=1e-6)
+    np.testing.assert_allclose(g, 0.334112, rtol=1e-5)
+    # L_Disc = -mean[log D(real) + log(1 - D(fake))]
+    #        = -[(ln 3/4 + ln 1/2) + (ln 1/2 + ln 1/4)] / 2 = (0.980829 + 2.079442) / 2 = 1.530135
+    d = dyn.discriminator_objective(logit_real, logit_fake)
+    np.testing.assert_allclose(d, 1.530135, rtol=1e-5)
+    # chi = 0: exactly the regression term
+    np.testing.assert_allclose(dyn.generator_objective(logit_fake, dn_pred, dn_true, 0.0), 1.25)
+
+
+def _gen_loss_setup(chi, data):
+    cfg = dataclasses.replace(CFG, chi=chi)
+    state = dyn.init(jax.random.key(0), cfg, N, M)
+    p = state.params
+    norm = p.norm.update(jnp.concatenate([data.s, data.action], -1), data.next_s - data.s)
+    gen0 = jax.tree.map(lambda x: x[0], p.gen)
+    disc0 = jax.tree.map(lambda x: x[0], state.disc)
+    batch = (data.s[:32], data.action[:32], data.next_s[:32])
+    loss = lambda g, d: gan.generator_loss(g, d, batch, norm, p.gen_def, state.disc_def,  # noqa
+                                           cfg)[0]
+    reg = lambda g: gan.generator_loss(g, disc0, batch, norm, p.gen_def, state.disc_def,  # noqa
+                                       dataclasses.replace(cfg, chi=0.0))[1]["reg_loss"]
+    return loss, reg, gen0, disc0, norm, p, batch
+
+
+def test_chi_zero_is_pure_regression(data):
+    loss, reg, gen0, disc0, norm, p, (s, a, s1) = _gen_loss_setup(0.0, data)
+    dn_pred = jax.vmap(lambda s_, a_: p.gen_def.apply(
+        gen0, (jnp.concatenate([s_, a_]) - norm.in_mean) / norm.in_std))(s, a)
+    mse = jnp.mean(((s1 - s - norm.out_mean) / norm.out_std - dn_pred) ** 2)
+    np.testing.assert_allclose(loss(gen0, disc0), mse, rtol=1e-5)
+    # no dependence on the discriminator at all
+    g_disc = jax.grad(loss, argnums=1)(gen0, disc0)
+    assert all(float(jnp.max(jnp.abs(x))) == 0.0 for x in jax.tree.leaves(g_disc))
+
+
+def test_gradient_through_discriminator_only_when_chi_positive(data):
+    for chi in (0.0, 0.4):
+        loss, reg, gen0, disc0, *_ = _gen_loss_setup(chi, data)
+        g_full = jax.grad(loss)(gen0, disc0)
+        g_reg = jax.grad(reg)(gen0)
+        # the part of the generator gradient that is not (1 - chi) * regression gradient
+        diff = max(float(jnp.max(jnp.abs(x - (1 - chi) * y)))
+                   for x, y in zip(jax.tree.leaves(g_full), jax.tree.leaves(g_reg)))
+        g_disc = max(float(jnp.max(jnp.abs(x)))
+                     for x in jax.tree.leaves(jax.grad(loss, argnums=1)(gen0, disc0)))
+        if chi == 0.0:
+            assert diff < 1e-7 and g_disc == 0.0
+        else:
+            assert diff > 1e-5 and g_disc > 1e-6
+
+
+def test_learns_linear_system(trained):
+    state, reg_losses = trained
+    assert float(reg_losses[-1]) < 0.1 * float(reg_losses[0])
+    test = make_batch(jax.random.key(10), 256)
+    pred = jax.vmap(dyn.predict, in_axes=(None, 0, 0))(state.params, test.s, test.action)
+    err = float(jnp.mean(jnp.abs(pred - test.next_s)))
+    ds = float(jnp.mean(jnp.abs(test.next_s - test.s)))
+    assert err < 0.15 * ds, (err, ds)   # one-step error small against the size of Δs
+
+
+def test_span_errors_exact_and_offset_model():
+    S = [jax.random.normal(jax.random.key(0), (N,))]
+    A = jax.random.uniform(jax.random.key(1), (7, M), minval=-1, maxval=1)
+    for a in A:
+        S.append(true_step(S[-1], a))
+    S = jnp.stack(S)
+    assert float(dyn.long_span_error_fn(true_step, S, A)) < 1e-5
+    assert float(dyn.short_span_error_fn(true_step, S, A)) < 1e-5
+    # constant-offset model c on top of the true step, identity dynamics: one-step errors are
+    # c each (sum T c); open loop the offset accumulates, i c at step i (sum c T (T+1) / 2).
+    c, T = 0.01, 7
+    S_id = jnp.zeros((T + 1, N))
+    off = lambda s, a: s + c  # noqa: E731
+    np.testing.assert_allclose(dyn.short_span_error_fn(off, S_id, A), c * T, rtol=1e-5)
+    np.testing.assert_allclose(dyn.long_span_error_fn(off, S_id, A), c * T * (T + 1) / 2,
+                               rtol=1e-5)
+
+
+def test_members_differ_and_uncertainty_off_distribution(trained):
+    state, _ = trained
+    p = state.params
+    test = make_batch(jax.random.key(11), 128)
+    members = jax.vmap(dyn.predict_members, in_axes=(None, 0, 0))(p, test.s, test.action)
+    assert float(jnp.max(jnp.abs(members[:, 0] - members[:, 1]))) > 1e-4
+    u_on = jax.vmap(dyn.uncertainty, in_axes=(None, 0, 0))(p, test.s, test.action)
+    off = make_batch(jax.random.key(11), 128, scale=10.0)
+    u_off = jax.vmap(dyn.uncertainty, in_axes=(None, 0, 0))(p, off.s, off.action)
+    assert float(jnp.mean(u_off)) > 3.0 * float(jnp.mean(u_on))
+    c_on = jax.vmap(dyn.confidence, in_axes=(None, 0, 0))(p, test.s, test.action)
+    c_off = jax.vmap(dyn.confidence, in_axes=(None, 0, 0))(p, off.s, off.action)
+    assert float(jnp.mean(c_off)) < float(jnp.mean(c_on))
+    assert float(p.u_ref) > 0.0
+    np.testing.assert_allclose(dyn.confidence_from_uncertainty(jnp.array(2.0), 1.0), 0.5)
+    np.testing.assert_allclose(dyn.confidence_from_uncertainty(jnp.array(0.5), 1.0), 1.0)
+
+
+def test_jacobian_matches_finite_differences(trained):
+    state, _ = trained
+    p = state.params
+    s = jnp.array([0.3, -0.2, 0.5, 0.1])
+    a = jnp.array([0.2, -0.4])
+    js, ja = jax.jacfwd(dyn.predict, argnums=(1, 2))(p, s, a)
+    assert js.shape == (N, N) and ja.shape == (N, M)
+    eps = 1e-2
+
+    def fd(f, x):
+        cols = [(f(x + eps * e) - f(x - eps * e)) / (2 * eps) for e in jnp.eye(x.shape[0])]
+        return jnp.stack(cols, -1)
+
+    fd_s = fd(lambda x: dyn.predict(p, x, a), s)
+    fd_a = fd(lambda x: dyn.predict(p, s, x), a)
+    np.testing.assert_allclose(js, fd_s, atol=2e-2)
+    np.testing.assert_allclose(ja, fd_a, atol=2e-2)
+    # and the learnt Jacobian is close to the true (A, B)
+    np.testing.assert_allclose(js, A_MAT, atol=0.15)
+
+
+@pytest.mark.slow
+def test_fig9_experiment_tiny(tmp_path):
+    root = pathlib.Path(__file__).resolve().parents[1]
+    out = subprocess.run([sys.executable, str(root / "experiments" / "fig9_dynamics.py"),
+                          "--tiny", "--out", str(tmp_path)], cwd=root, capture_output=True,
+                         text=True, timeout=1800)
+    assert out.returncode == 0, out.stderr[-3000:]
+    for name in ("fig9.png", "fig9.csv", "summary.md"):
+        assert (tmp_path / name).exists()
