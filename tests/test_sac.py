@@ -1,0 +1,301 @@
+"""Improved SAC: hand-computed losses, confidence weighting, stop-gradient, tanh-Gaussian,
+bootstrapping, jit, and a tiny learning run on a pure-JAX point mass."""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dexjax.agents import sac
+from dexjax.agents.sac import losses
+from dexjax.agents.sac.networks import make_networks, sample_tanh_gaussian
+from dexjax.config import SACConfig
+from dexjax.types import Transition
+
+L = losses.LossBatch
+
+
+def _zero(params):
+    return jax.tree_util.tree_map(jnp.zeros_like, params)
+
+
+def _set(params, path, value):
+    """Returns params with the leaf at ``path`` (tuple of keys under 'params') set."""
+    p = jax.tree_util.tree_map(lambda x: x, params)  # copy of the nested dicts
+    node = p["params"]
+    for k in path[:-1]:
+        node = node[k]
+    node[path[-1]] = jnp.asarray(value, jnp.float32).reshape(node[path[-1]].shape)
+    return p
+
+
+# Tiny networks: one hidden layer of 2 units, 1-D observation and action.
+NETS = make_networks((2,), 1)
+OBS1, ACT1 = jnp.zeros((1, 1)), jnp.zeros((1, 1))
+
+
+def _const_critic(q1, q2):
+    """Q1 = q1, Q2 = q2 everywhere: all weights 0, final biases q1, q2."""
+    p = _zero(NETS.critic_init(jax.random.PRNGKey(0), OBS1, ACT1))
+    p = _set(p, ("q0", "dense_1", "bias"), [q1])
+    return _set(p, ("q1", "dense_1", "bias"), [q2])
+
+
+def _linear_critic():
+    """Q1(s, a) = a, Q2(s, a) = a + 1, so min Q = a.
+
+    Input x = [obs, action]; hidden h0 = relu(0*obs + 1*a + 10) = a + 10 (a in [-1, 1]);
+    Q1 = 1*h0 - 10 = a, Q2 = 1*h0 - 9 = a + 1.
+    """
+    p = _zero(NETS.critic_init(jax.random.PRNGKey(0), OBS1, ACT1))
+    for head, b2 in (("q0", -10.0), ("q1", -9.0)):
+        p = _set(p, (head, "dense_0", "kernel"), [[0.0, 0.0], [1.0, 0.0]])
+        p = _set(p, (head, "dense_0", "bias"), [10.0, 0.0])
+        p = _set(p, (head, "dense_1", "kernel"), [[1.0], [0.0]])
+        p = _set(p, (head, "dense_1", "bias"), [b2])
+    return p
+
+
+def _const_value(v):
+    p = _zero(NETS.value_init(jax.random.PRNGKey(0), OBS1))
+    return _set(p, ("v", "dense_1", "bias"), [v])
+
+
+def _const_actor(mean, log_std):
+    p = _zero(NETS.actor_init(jax.random.PRNGKey(0), OBS1))
+    p = _set(p, ("mean", "bias"), [mean])
+    return _set(p, ("log_std", "bias"), [log_std])
+
+
+def _batch(reward, terminated, action=None, hvat=None, mask=None, weight=None):
+    b = len(reward)
+    f = lambda x, d: jnp.asarray(d if x is None else x, jnp.float32)  # noqa: E731
+    return L(obs=jnp.zeros((b, 1)), action=f(action, np.zeros(b)).reshape(b, 1),
+             reward=f(reward, 0), next_obs=jnp.zeros((b, 1)), terminated=f(terminated, 0),
+             hvat=f(hvat, np.zeros(b)), mask=f(mask, np.ones(b)),
+             critic_weight=f(weight, np.ones(b)))
+
+
+def _ref_sample(key, b, mean, log_std):
+    """numpy reference of the reparameterised tanh-Gaussian sample and its log-density."""
+    eps = np.asarray(jax.random.normal(key, (b, 1)), np.float64)[:, 0]
+    u = mean + math.exp(log_std) * eps
+    logp = (-0.5 * eps ** 2 - log_std - 0.5 * math.log(2 * math.pi)
+            - np.log(1 - np.tanh(u) ** 2))
+    return np.tanh(u), logp
+
+
+CRITIC_CTX = dict(networks=NETS, reward_scale=10.0, discount=0.9)
+
+
+# ------------------------------------------------------------------ critic (eqs. 19, 20)
+def test_critic_loss_hand_computed_and_bootstrapping():
+    # Q1 = 1, Q2 = 2, V_target = 3, reward scale 10, discount 0.9.
+    # row 0: r = 1, truncated (terminated 0) -> bootstraps: Q_hat = 10*1 + 0.9*3 = 12.7
+    #        l0 = 1/2 (1 - 12.7)^2 + 1/2 (2 - 12.7)^2 = 68.445 + 57.245 = 125.69
+    # row 1: r = -1, terminated -> no bootstrap: Q_hat = -10
+    #        l1 = 1/2 (11)^2 + 1/2 (12)^2 = 60.5 + 72 = 132.5
+    # loss = (125.69 + 132.5) / 2 = 129.095
+    loss, aux = losses.critic_loss(_const_critic(1.0, 2.0), _batch([1.0, -1.0], [0.0, 1.0]),
+                                   None, target_value_params=_const_value(3.0), **CRITIC_CTX)
+    np.testing.assert_allclose(loss, 129.095, rtol=1e-5)
+    np.testing.assert_allclose(aux["q_target"], (12.7 - 10.0) / 2, rtol=1e-5)
+
+
+def test_hvat_critic_weighted_by_conf_hand_computed():
+    # Same rows twice: rows 0-1 real, rows 2-3 HVAT with conf 0.5 and 0.
+    # loss = (125.69 + 132.5 + 0.5 * 125.69 + 0 * 132.5) / 4 = 321.035 / 4 = 80.25875
+    b = _batch([1.0, -1.0] * 2, [0.0, 1.0] * 2, hvat=[0, 0, 1, 1],
+               weight=[1.0, 1.0, 0.5, 0.0])
+    loss, _ = losses.critic_loss(_const_critic(1.0, 2.0), b, None,
+                                 target_value_params=_const_value(3.0), **CRITIC_CTX)
+    np.testing.assert_allclose(loss, 80.25875, rtol=1e-5)
+
+
+def _transitions(key, n, conf=1.0, obs=3, act=2):
+    ks = jax.random.split(key, 4)
+    return Transition(obs=jax.random.normal(ks[0], (n, obs)),
+                      action=jax.random.uniform(ks[1], (n, act), minval=-1, maxval=1),
+                      reward=jax.random.normal(ks[2], (n,)),
+                      next_obs=jax.random.normal(ks[3], (n, obs)),
+                      terminated=(jnp.arange(n) % 3 == 0).astype(jnp.float32),
+                      truncated=jnp.zeros((n,)), s=jnp.zeros((n, obs)),
+                      next_s=jnp.zeros((n, obs)), goal=jnp.zeros((n, 1)),
+                      conf=jnp.full((n,), conf))
+
+
+@pytest.fixture(scope="module")
+def small_state():
+    cfg = SACConfig(hidden_sizes=(8, 8))
+    st = sac.init(jax.random.PRNGKey(0), cfg, 3, 2)
+    return sac.update_normalizer(st, jax.random.normal(jax.random.PRNGKey(9), (16, 3)))
+
+
+def _critic(state, batch):
+    nets = make_networks(state.cfg.hidden_sizes, state.action_size)
+    return losses.critic_loss(state.critic_params, batch, None,
+                              target_value_params=state.target_value_params, networks=nets,
+                              reward_scale=10.0, discount=0.99)[0]
+
+
+def test_conf_one_equals_plain_critic_loss(small_state):
+    real = _transitions(jax.random.PRNGKey(1), 6)
+    hvat = _transitions(jax.random.PRNGKey(2), 4, conf=1.0)
+    both = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), real, hvat)
+    with_hvat = _critic(small_state, sac.make_loss_batch(small_state, real, hvat, 1.0))
+    plain = _critic(small_state, sac.make_loss_batch(small_state, both, None, 1.0))
+    np.testing.assert_allclose(with_hvat, plain, rtol=1e-6)
+    # Empty HVAT buffer (hvat_valid = 0): exactly the plain loss on the real rows.
+    masked = _critic(small_state, sac.make_loss_batch(small_state, real, hvat, 0.0))
+    real_only = _critic(small_state, sac.make_loss_batch(small_state, real, None, 1.0))
+    np.testing.assert_allclose(masked, real_only, rtol=1e-6)
+
+
+def test_conf_zero_gives_sample_zero_gradient(small_state):
+    real = _transitions(jax.random.PRNGKey(1), 6)
+    hvat = _transitions(jax.random.PRNGKey(2), 2, conf=1.0).replace(conf=jnp.array([1.0, 0.0]))
+    batch = sac.make_loss_batch(small_state, real, hvat, 1.0)
+    g_row = jax.grad(lambda a: _critic(small_state, batch._replace(action=a)))(batch.action)
+    np.testing.assert_array_equal(g_row[-1], 0.0)  # the conf-0 row
+    assert np.all(np.abs(g_row[-2]) > 0)  # the conf-1 row does pull
+    # Changing the conf-0 row's data leaves the parameter gradient unchanged.
+    nets = make_networks(small_state.cfg.hidden_sizes, 2)
+
+    def pgrad(b):
+        return jax.grad(lambda p: losses.critic_loss(
+            p, b, None, target_value_params=small_state.target_value_params, networks=nets,
+            reward_scale=10.0, discount=0.99)[0])(small_state.critic_params)
+
+    other = batch._replace(reward=batch.reward.at[-1].set(1e3),
+                           action=batch.action.at[-1].set(0.7))
+    for x, y in zip(jax.tree_util.tree_leaves(pgrad(batch)),
+                    jax.tree_util.tree_leaves(pgrad(other))):
+        np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-7)
+    # Ablation: confidence weighting off ignores conf.
+    off = small_state.replace(cfg=SACConfig(hidden_sizes=(8, 8), confidence_weighting=False))
+    np.testing.assert_array_equal(sac.make_loss_batch(off, real, hvat, 1.0).critic_weight, 1.0)
+
+
+# ------------------------------------------------------------------ value (eq. 22) and actor
+def test_value_loss_hand_computed_real_and_hvat():
+    # min Q(s, a) = a (linear critic); V = 0.5; alpha = 1; actor N(0.2, e^-1) squashed.
+    # real row:  V_hat = a' - log pi(a')
+    # HVAT row:  V_hat = 1/2 (a' + a_hvat) - log pi(a'),   a_hvat = -0.6
+    # loss = mean 1/2 (0.5 - V_hat)^2, with a', log pi from the numpy reference of eq. 27.
+    key = jax.random.PRNGKey(3)
+    b = _batch([0.0, 0.0], [0.0, 0.0], action=[0.9, -0.6], hvat=[0.0, 1.0])
+    loss, _ = losses.value_loss(_const_value(0.5), b, key, actor_params=_const_actor(0.2, -1.0),
+                                critic_params=_linear_critic(), log_alpha=jnp.zeros(()),
+                                networks=NETS)
+    a, logp = _ref_sample(key, 2, 0.2, -1.0)
+    v_hat = np.array([a[0] - logp[0], 0.5 * (a[1] - 0.6) - logp[1]])
+    np.testing.assert_allclose(loss, np.mean(0.5 * (0.5 - v_hat) ** 2), rtol=1e-5)
+
+
+def test_actor_and_temperature_loss_hand_computed():
+    # actor loss = mean(alpha log pi(a') - min Q(s, a')) = mean(2 log pi - a'), alpha = 2.
+    key = jax.random.PRNGKey(4)
+    b = _batch([0.0] * 3, [0.0] * 3, hvat=[0, 0, 1])
+    loss, aux = losses.actor_loss(_const_actor(-0.3, -0.5), b, key,
+                                  critic_params=_linear_critic(),
+                                  log_alpha=jnp.log(2.0), networks=NETS)
+    a, logp = _ref_sample(key, 3, -0.3, -0.5)
+    np.testing.assert_allclose(loss, np.mean(2 * logp - a), rtol=1e-5)
+    np.testing.assert_allclose(aux["entropy"], -logp.mean(), rtol=1e-5)
+    # temperature loss = mean(-alpha (log pi + target)) with target -1.
+    t_loss, _ = losses.temperature_loss(jnp.log(2.0), b, None, log_pi=aux["log_pi"],
+                                        target_entropy=-1.0)
+    np.testing.assert_allclose(t_loss, np.mean(-2.0 * (logp - 1.0)), rtol=1e-5)
+
+
+def test_targets_carry_no_gradient():
+    key = jax.random.PRNGKey(5)
+    b = _batch([1.0, -1.0], [0.0, 1.0], action=[0.3, -0.2], hvat=[0.0, 1.0])
+    nz = lambda t: sum(float(jnp.sum(jnp.abs(x))) for x in jax.tree_util.tree_leaves(t))  # noqa
+    g_target = jax.grad(lambda tp: losses.critic_loss(
+        _const_critic(1.0, 2.0), b, None, target_value_params=tp, **CRITIC_CTX)[0])(
+        _const_value(3.0))
+    assert nz(g_target) == 0.0
+    value = lambda ap, cp, la: losses.value_loss(  # noqa: E731
+        _const_value(0.5), b, key, actor_params=ap, critic_params=cp, log_alpha=la,
+        networks=NETS)[0]
+    g = jax.grad(value, argnums=(0, 1, 2))(_const_actor(0.1, -1.0), _linear_critic(),
+                                           jnp.zeros(()))
+    assert nz(g) == 0.0
+    g_alpha = jax.grad(lambda la: losses.actor_loss(
+        _const_actor(0.1, -1.0), b, key, critic_params=_linear_critic(), log_alpha=la,
+        networks=NETS)[0])(jnp.zeros(()))
+    assert float(g_alpha) == 0.0
+
+
+# ------------------------------------------------------------------ tanh-Gaussian (eq. 27)
+def test_tanh_gaussian_log_prob_change_of_variables_and_monte_carlo():
+    mean, log_std = jnp.array([0.4]), jnp.array([-0.3])
+    keys = jax.random.split(jax.random.PRNGKey(6), 20000)
+    a, logp = jax.vmap(lambda k: sample_tanh_gaussian(mean, log_std, k))(keys)
+    # Change of variables: p(a) = N(atanh a; m, s) / (1 - a^2).
+    a64, s = np.asarray(a, np.float64)[:, 0], math.exp(-0.3)
+    u = np.arctanh(a64)
+    ref = -0.5 * ((u - 0.4) / s) ** 2 - math.log(s) - 0.5 * math.log(2 * math.pi) \
+        - np.log(1 - a64 ** 2)
+    np.testing.assert_allclose(logp, ref, rtol=1e-3, atol=1e-3)
+    np.testing.assert_allclose(sac.tanh_gaussian_log_prob(mean, log_std, jnp.arctanh(a[:5])),
+                               logp[:5], rtol=1e-4, atol=1e-4)
+    # The density integrates to 1 on (-1, 1) and P(a < 0.3) matches the sample frequency.
+    grid = np.linspace(-1 + 1e-6, 1 - 1e-6, 200001)
+    dens = np.exp(np.asarray(sac.tanh_gaussian_log_prob(
+        mean, log_std, jnp.arctanh(jnp.asarray(grid, jnp.float32))[:, None]), np.float64))
+    np.testing.assert_allclose(np.trapezoid(dens, grid), 1.0, atol=2e-3)
+    sel = grid < 0.3
+    np.testing.assert_allclose(np.trapezoid(dens[sel], grid[sel]), np.mean(a64 < 0.3), atol=0.015)
+
+
+def test_actions_in_range_and_finite_when_saturated():
+    mean = jnp.array([-50.0, 0.0, 50.0])
+    a, logp = sample_tanh_gaussian(mean, jnp.full((3,), 2.0), jax.random.PRNGKey(7))
+    assert np.all(np.abs(np.asarray(a)) <= 1.0) and np.isfinite(float(logp))
+    st = sac.init(jax.random.PRNGKey(0), SACConfig(hidden_sizes=(8,)), 3, 2)
+    obs = 100.0 * jax.random.normal(jax.random.PRNGKey(8), (64, 3))
+    for det in (False, True):
+        act = sac.act(st, obs, jax.random.PRNGKey(1), deterministic=det)
+        assert act.shape == (64, 2) and np.all(np.abs(np.asarray(act)) <= 1.0)
+    single = sac.policy_apply(sac.policy_params(st), obs[0], jax.random.PRNGKey(1))
+    assert single.shape == (2,)
+
+
+# ------------------------------------------------------------------ update under jit
+def test_update_jit_no_retrace_deterministic_and_finite(small_state):
+    traces = []
+
+    def upd(st, r, h, k, v):
+        traces.append(1)
+        return sac.update(st, r, h, k, hvat_valid=v)
+
+    f = jax.jit(upd)
+    g = 3
+    real = jax.tree_util.tree_map(lambda x: x.reshape((g, 4) + x.shape[1:]),
+                                  _transitions(jax.random.PRNGKey(1), 12))
+    hvat = jax.tree_util.tree_map(lambda x: x.reshape((g, 2) + x.shape[1:]),
+                                  _transitions(jax.random.PRNGKey(2), 6, conf=0.5))
+    s1, m1 = f(small_state, real, hvat, jax.random.PRNGKey(3), jnp.array([0.0, 1.0, 1.0]))
+    s2, m2 = f(s1, real, hvat, jax.random.PRNGKey(4), jnp.array([1.0, 1.0, 1.0]))
+    assert len(traces) == 1
+    assert int(s2.step) == 2 * g
+    assert all(np.isfinite(float(v)) for v in m2.values())
+    s1b, _ = f(small_state, real, hvat, jax.random.PRNGKey(3), jnp.array([0.0, 1.0, 1.0]))
+    for x, y in zip(jax.tree_util.tree_leaves(s1), jax.tree_util.tree_leaves(s1b)):
+        np.testing.assert_array_equal(x, y)
+    # Target V moved by tau towards V, not onto it.
+    tv = jax.tree_util.tree_leaves(s1.target_value_params)[0]
+    v0 = jax.tree_util.tree_leaves(small_state.value_params)[0]
+    v1 = jax.tree_util.tree_leaves(s1.value_params)[0]
+    assert not np.allclose(tv, v1) and not np.allclose(tv, v0)
+    # Plain SAC path (hvat None) and the learned temperature both run.
+    s3, _ = jax.jit(sac.update)(small_state, real, None, jax.random.PRNGKey(5))
+    learn = small_state.replace(cfg=SACConfig(hidden_sizes=(8, 8), learn_temperature=True))
+    s4, m4 = jax.jit(sac.update)(learn, real, hvat, jax.random.PRNGKey(5))
+    assert float(s4.log_alpha) != 0.0 and float(s3.log_alpha) == 0.0
