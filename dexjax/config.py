@@ -46,7 +46,10 @@ class EnvConfig:
     action_cost_weight: float = 0.1
     """Weight of the U-shaped action loss in the task cost (paper silent)."""
     distance_scale: float = 10.0
-    """Task errors are multiplied by this before eq. 13 (metres / radians -> O(1) units)."""
+    """Reach: fingertip distances (metres) are multiplied by this before eq. 13."""
+    angle_scale: float = 1.0
+    """Pointer: the wrapped angle error (radians, already O(1)) is multiplied by this before
+    eq. 13."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -299,6 +302,7 @@ class Config:
         _positive("env.alpha_a", e.alpha_a)
         _nonnegative("env.action_cost_weight", e.action_cost_weight)
         _positive("env.distance_scale", e.distance_scale)
+        _positive("env.angle_scale", e.angle_scale)
 
         _positive_int("dynamics.ensemble_size", d.ensemble_size)
         if d.ensemble_size < 2:
