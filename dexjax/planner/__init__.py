@@ -1,0 +1,11 @@
+"""Adaptive iLQR planning kernel (Sections 2.2-2.4, eqs. 5-18): costs, LQR backward pass,
+line searches, the iLQR loop and MPC. One problem per call; vmap at the call site."""
+
+from dexjax.planner import costs
+from dexjax.planner.ilqr import ILQRInfo, ilqr, policy_rollout, rollout, trajectory_cost
+from dexjax.planner.lqr import BackwardResult, Linearization, backward_pass, linearize
+from dexjax.planner.mpc import MPCResult, mpc, shift_plan
+
+__all__ = ["costs", "ilqr", "ILQRInfo", "rollout", "policy_rollout", "trajectory_cost", "mpc",
+           "MPCResult", "shift_plan", "linearize", "backward_pass", "Linearization",
+           "BackwardResult"]

@@ -1,0 +1,291 @@
+"""The adaptive iLQR kernel (Section 2.4, Fig. 7, Table 3): one problem, vmapped by the caller.
+
+Each outer iteration linearises the current trajectory once, then an inner loop runs the
+regularised backward pass and a line search until a trajectory with a strictly lower cost is
+found; a failed backward pass (``Q_uu`` not positive definite) or a line search that reaches
+its floor grows ``mu`` and reruns the backward pass. Every loop is a ``lax.while_loop`` whose
+carry is a named NamedTuple.
+
+Regularisation schedule (Tassa, Erez & Todorov 2012, Sec. II-F) and Table 3's symbols:
+
+* ``delta0`` is the base factor Δ0 (Table 3: "initial gain coefficient" Δ0 = 1.5) and
+  ``delta_star`` the initial value of the running factor Δ (Table 3: "gain coefficient"
+  Δ* = 1.2); ``mu0`` = 0.1 is the initial μ and ``mu_max`` = 10 the give-up bound.
+* increase: ``Δ <- max(Δ0, Δ·Δ0)``, ``μ <- max(μ_min, μ·Δ)``;
+* decrease (after an accepted step): ``Δ <- min(1/Δ0, Δ/Δ0)``, ``μ <- μ·Δ`` and 0 once it
+  falls below ``μ_min``.
+* From μ0 = 0.1 with Δ* = 1.2, four consecutive increases give μ = 0.18, 0.49, 1.97, 12.0:
+  the fourth exceeds μ_max, the solve stops and returns the best trajectory found so far.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from dexjax.config import PlannerConfig
+from dexjax.planner.lqr import BackwardResult, CostFn, DynamicsFn, backward_pass, linearize
+
+
+class ILQRInfo(NamedTuple):
+    """What one solve did (all scalars)."""
+
+    iterations: jax.Array
+    """Outer iterations run (linearisations), int32."""
+    alpha: jax.Array
+    """Line-search step of the last accepted iteration; 0 if none was accepted."""
+    mu: jax.Array
+    """Final regularisation μ."""
+    num_backward_failures: jax.Array
+    """Backward passes that failed (non-positive-definite ``Q_uu``), int32."""
+    cost_initial: jax.Array
+    """Cost of the initial trajectory (NaN / inf mapped to +inf)."""
+    cost_final: jax.Array
+    """Cost of the returned trajectory, ``<= cost_initial``."""
+    converged: jax.Array
+    """True when the relative cost decrease or the expected decrease fell below
+    ``cfg.tolerance``; False when the solve hit ``max_iterations`` or ``mu_max``."""
+
+
+class _Trial(NamedTuple):
+    found: jax.Array
+    X: jax.Array
+    U: jax.Array
+    cost: jax.Array
+    alpha: jax.Array
+
+
+class _SeqSearchCarry(NamedTuple):
+    index: jax.Array  # alpha = decay ** -index
+    trial: _Trial
+
+
+class _InnerCarry(NamedTuple):
+    mu: jax.Array
+    delta: jax.Array
+    failures: jax.Array
+    small: jax.Array  # expected decrease below tolerance: converged, no step needed
+    trial: _Trial
+
+
+class _OuterCarry(NamedTuple):
+    X: jax.Array
+    U: jax.Array
+    cost: jax.Array
+    mu: jax.Array
+    delta: jax.Array
+    iteration: jax.Array
+    alpha: jax.Array
+    failures: jax.Array
+    converged: jax.Array
+    done: jax.Array
+
+
+# ---------------------------------------------------------------------- rollouts and costs
+def rollout(dynamics_fn: DynamicsFn, dyn_params, x0: jax.Array, U: jax.Array) -> jax.Array:
+    """Open-loop rollout.
+
+    Args:
+      x0: ``[n]``; U: ``[H, m]``.
+    Returns:
+      ``X`` ``[H+1, n]`` with ``X[0] = x0``.
+    """
+    def step(x, u):
+        xn = dynamics_fn(dyn_params, x, u)
+        return xn, xn
+
+    _, Xs = lax.scan(step, x0, U)
+    return jnp.concatenate([x0[None], Xs])
+
+
+def policy_rollout(dynamics_fn: DynamicsFn, dyn_params, policy_fn: Callable, policy_params,
+                   x0: jax.Array, horizon: int, key: jax.Array):
+    """Initial reference trajectory from an existing control strategy (Section 2.4).
+
+    Args:
+      policy_fn: ``policy_fn(policy_params, x[n], key) -> u[m]``.
+      horizon: ``H`` (static).
+      key: PRNG key, split into one subkey per step.
+    Returns:
+      ``(X [H+1, n], U [H, m])``.
+    """
+    keys = jax.random.split(key, horizon)
+
+    def step(x, k):
+        u = policy_fn(policy_params, x, k)
+        return dynamics_fn(dyn_params, x, u), (x, u)
+
+    xH, (Xs, U) = lax.scan(step, x0, keys)
+    return jnp.concatenate([Xs, xH[None]]), U
+
+
+def trajectory_cost(cost_fn: CostFn, cost_params, X: jax.Array, U: jax.Array) -> jax.Array:
+    """Eq. 5: ``sum_{t<H} l(x_t, u_t, t) + l(x_H, 0, H)``.
+
+    Args:
+      X: ``[H+1, n]``; U: ``[H, m]``.
+    Returns:
+      scalar cost (NaN passes through; the solver maps it to +inf).
+    """
+    H = U.shape[0]
+    Up = jnp.concatenate([U, jnp.zeros((1,) + U.shape[1:], U.dtype)])
+    ts = jnp.arange(H + 1)
+    return jnp.sum(jax.vmap(lambda x, u, t: cost_fn(cost_params, x, u, t))(X, Up, ts))
+
+
+def _safe(c: jax.Array, dtype) -> jax.Array:
+    c = c.astype(dtype)
+    return jnp.where(jnp.isfinite(c), c, jnp.inf)
+
+
+def _closed_loop(dynamics_fn, dyn_params, cost_fn, cost_params, X, U, bp: BackwardResult,
+                 alpha, dtype):
+    """Forward pass ``u_t = U_t + alpha k_t + K_t (x_t - X_t)``; returns (X, U, safe cost)."""
+    def step(x, inp):
+        xr, ur, k, K = inp
+        u = ur + alpha * k + K @ (x - xr)
+        return dynamics_fn(dyn_params, x, u), (x, u)
+
+    xH, (Xs, Un) = lax.scan(step, X[0], (X[:-1], U, bp.k, bp.K))
+    Xn = jnp.concatenate([Xs, xH[None]])
+    return Xn, Un, _safe(trajectory_cost(cost_fn, cost_params, Xn, Un), dtype)
+
+
+# ---------------------------------------------------------------------- line searches
+def _num_alphas(cfg: PlannerConfig) -> int:
+    """Trials of the sequential search: alpha = decay^-j for j = 0..J with alpha >= alpha_min."""
+    return int(math.floor(math.log(1.0 / cfg.alpha_min) / math.log(cfg.alpha_decay) + 1e-9)) + 1
+
+
+def _search_sequential(forward, cost_old, X, U, cfg: PlannerConfig, dtype) -> _Trial:
+    """α = 1, 1/1.1, ... until the cost strictly decreases or α would drop below its floor."""
+    J = _num_alphas(cfg)
+
+    def cond(c: _SeqSearchCarry):
+        return (~c.trial.found) & (c.index < J)
+
+    def body(c: _SeqSearchCarry):
+        alpha = jnp.asarray(cfg.alpha_decay, dtype) ** (-c.index.astype(dtype))
+        Xn, Un, cost = forward(alpha)
+        found = cost < cost_old
+        return _SeqSearchCarry(c.index + 1, _Trial(found, Xn, Un, cost, alpha))
+
+    init = _SeqSearchCarry(jnp.zeros((), jnp.int32),
+                           _Trial(jnp.array(False), X, U, cost_old, jnp.zeros((), dtype)))
+    return lax.while_loop(cond, body, init).trial
+
+
+def _search_parallel(forward, cost_old, X, U, cfg: PlannerConfig, dtype) -> _Trial:
+    """K step sizes evenly spaced on the sequential search's log grid, in one vmapped rollout;
+    the lowest strictly decreasing cost wins."""
+    J = _num_alphas(cfg)
+    idx = jnp.round(jnp.linspace(0.0, J - 1, cfg.num_parallel_alphas))
+    alphas = jnp.asarray(cfg.alpha_decay, dtype) ** (-idx.astype(dtype))
+    Xs, Us, costs = jax.vmap(forward)(alphas)
+    costs = jnp.where(costs < cost_old, costs, jnp.inf)
+    best = jnp.argmin(costs)
+    found = jnp.isfinite(costs[best])
+    return _Trial(found, jnp.where(found, Xs[best], X), jnp.where(found, Us[best], U),
+                  jnp.where(found, costs[best], cost_old), jnp.where(found, alphas[best], 0.0))
+
+
+# ---------------------------------------------------------------------- μ schedule
+def _mu_increase(mu, delta, cfg: PlannerConfig):
+    delta = jnp.maximum(cfg.delta0, delta * cfg.delta0)
+    return jnp.maximum(cfg.mu_min, mu * delta), delta
+
+
+def _mu_decrease(mu, delta, cfg: PlannerConfig):
+    delta = jnp.minimum(1.0 / cfg.delta0, delta / cfg.delta0)
+    mu = mu * delta
+    return jnp.where(mu < cfg.mu_min, 0.0, mu), delta
+
+
+# ---------------------------------------------------------------------- the solver
+@functools.partial(jax.jit, static_argnames=("dynamics_fn", "cost_fn", "cfg"))
+def ilqr(dynamics_fn: DynamicsFn, cost_fn: CostFn, x0: jax.Array, U0: jax.Array,
+         cfg: PlannerConfig, dyn_params: Any = (), cost_params: Any = ()):
+    """Adaptive iLQR for one problem (Sections 2.2-2.4, eqs. 5-12, Table 3).
+
+    ``dynamics_fn``, ``cost_fn`` and ``cfg`` are static (hash by identity / value): pass the
+    same function objects each call. Parameters are traced arrays, so a retrained model of the
+    same shapes never recompiles. Vmap over problems at the call site, e.g.
+    ``jax.vmap(lambda x0, U0, g: ilqr(f, l, x0, U0, cfg, params, g))(X0, U0s, goals)``.
+
+    Args:
+      dynamics_fn: ``dynamics_fn(dyn_params, x[n], u[m]) -> x_next[n]``, differentiable.
+      cost_fn: ``cost_fn(cost_params, x[n], u[m], t) -> scalar``; ``t`` is a traced int32 and
+        ``t == H`` is the terminal step (with ``u = 0``): branch with ``jnp.where``.
+      x0: ``[n]`` start state.
+      U0: ``[H, m]`` initial controls; the horizon ``H`` is ``U0.shape[0]`` (``cfg.horizon``
+        is what callers use to build ``U0``), e.g. from :func:`policy_rollout`.
+      cfg: the planner configuration.
+      dyn_params, cost_params: pytrees of arrays.
+    Returns:
+      ``(X [H+1, n], U [H, m], info: ILQRInfo)``. The returned trajectory never costs more
+      than the initial one; NaN / inf costs count as +inf and are rejected.
+    """
+    dtype = jnp.result_type(x0.dtype, U0.dtype, jnp.float32)
+    x0, U0 = x0.astype(dtype), U0.astype(dtype)
+    X0 = rollout(dynamics_fn, dyn_params, x0, U0)
+    cost0 = _safe(trajectory_cost(cost_fn, cost_params, X0, U0), dtype)
+    search = _search_parallel if cfg.line_search == "parallel" else _search_sequential
+    tol = jnp.asarray(cfg.tolerance, dtype)
+
+    def inner(c: _OuterCarry, lin) -> _InnerCarry:
+        def forward_for(bp):
+            return functools.partial(_closed_loop, dynamics_fn, dyn_params, cost_fn,
+                                     cost_params, c.X, c.U, bp, dtype=dtype)
+
+        def cond(s: _InnerCarry):
+            return (~s.trial.found) & (~s.small) & (s.mu <= cfg.mu_max)
+
+        def body(s: _InnerCarry):
+            bp = backward_pass(lin, s.mu, cfg.regularization)
+            expected = -(bp.dv1 + bp.dv2)
+            small = bp.ok & (expected <= tol * jnp.abs(c.cost))
+            no_trial = _Trial(jnp.array(False), c.X, c.U, c.cost, jnp.zeros((), dtype))
+            trial = lax.cond(bp.ok & ~small,
+                             lambda: search(forward_for(bp), c.cost, c.X, c.U, cfg, dtype),
+                             lambda: no_trial)
+            mu_d, delta_d = _mu_decrease(s.mu, s.delta, cfg)
+            mu_i, delta_i = _mu_increase(s.mu, s.delta, cfg)
+            mu = jnp.where(small, s.mu, jnp.where(trial.found, mu_d, mu_i))
+            delta = jnp.where(small, s.delta, jnp.where(trial.found, delta_d, delta_i))
+            return _InnerCarry(mu.astype(dtype), delta.astype(dtype),
+                               s.failures + (~bp.ok).astype(jnp.int32), small, trial)
+
+        init = _InnerCarry(c.mu, c.delta, c.failures, jnp.array(False),
+                           _Trial(jnp.array(False), c.X, c.U, c.cost, jnp.zeros((), dtype)))
+        return lax.while_loop(cond, body, init)
+
+    def outer_cond(c: _OuterCarry):
+        return (~c.done) & (c.iteration < cfg.max_iterations)
+
+    def outer_body(c: _OuterCarry):
+        lin = linearize(dynamics_fn, cost_fn, dyn_params, cost_params, c.X, c.U,
+                        second_order=cfg.second_order)
+        s = inner(c, lin)
+        acc = s.trial.found
+        rel = (c.cost - s.trial.cost) / jnp.maximum(jnp.abs(c.cost), jnp.finfo(dtype).tiny)
+        converged = s.small | (acc & (rel <= tol))
+        return _OuterCarry(
+            X=jnp.where(acc, s.trial.X, c.X), U=jnp.where(acc, s.trial.U, c.U),
+            cost=jnp.where(acc, s.trial.cost, c.cost), mu=s.mu, delta=s.delta,
+            iteration=c.iteration + 1, alpha=jnp.where(acc, s.trial.alpha, c.alpha),
+            failures=s.failures, converged=converged, done=converged | ~(acc | s.small))
+
+    init = _OuterCarry(X=X0, U=U0, cost=cost0, mu=jnp.asarray(cfg.mu0, dtype),
+                       delta=jnp.asarray(cfg.delta_star, dtype), iteration=jnp.zeros((), jnp.int32),
+                       alpha=jnp.zeros((), dtype), failures=jnp.zeros((), jnp.int32),
+                       converged=jnp.array(False), done=jnp.array(False))
+    c = lax.while_loop(outer_cond, outer_body, init)
+    info = ILQRInfo(iterations=c.iteration, alpha=c.alpha, mu=c.mu,
+                    num_backward_failures=c.failures, cost_initial=cost0, cost_final=c.cost,
+                    converged=c.converged)
+    return c.X, c.U, info

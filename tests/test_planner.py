@@ -1,0 +1,305 @@
+"""Adaptive iLQR kernel: Riccati oracle, monotone line search, μ growth, NaN rejection,
+vmap == loop, no retrace, pendulum swing-up, MPC, and the MJX reach task (slow).
+
+Float64 is switched on per test with ``jax.enable_x64(True)`` (a context manager), so it
+does not leak into other test files. Dynamics and costs are module-level functions: the
+solver's jit cache keys on them, so tests reuse compiled programs.
+"""
+
+import dataclasses
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dexjax import planner
+from dexjax.config import PlannerConfig
+from dexjax.planner import costs
+
+H_LQ, N_LQ, M_LQ = 12, 4, 2
+
+
+@pytest.fixture
+def x64():
+    with jax.enable_x64(True):
+        yield
+
+
+# ---------------------------------------------------------------------- linear-quadratic oracle
+def linear(p, x, u):
+    A, B = p
+    return A @ x + B @ u
+
+
+def quadratic(p, x, u, t):
+    Q, R, Qf = p
+    return jnp.where(t == H_LQ, x @ Qf @ x, x @ Q @ x + u @ R @ u)
+
+
+def _lq_problem(seed):
+    rng = np.random.default_rng(seed)
+    A = np.eye(N_LQ) + 0.2 * rng.normal(size=(N_LQ, N_LQ))
+    B = rng.normal(size=(N_LQ, M_LQ))
+    Q = np.diag(rng.uniform(0.5, 2.0, N_LQ))
+    R = np.diag(rng.uniform(0.05, 0.5, M_LQ))
+    Qf = 5.0 * np.eye(N_LQ)
+    return A, B, Q, R, Qf, rng.normal(size=N_LQ)
+
+
+def _riccati(A, B, Q, R, Qf, x0, H):
+    """Finite-horizon discrete LQR for J = sum x'Qx + u'Ru + x_H' Qf x_H (numpy oracle)."""
+    P, gains = Qf, []
+    for _ in range(H):
+        K = -np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
+        P = Q + A.T @ P @ (A + B @ K)
+        gains.append(K)
+    x, U, J = x0, [], 0.0
+    for K in reversed(gains):
+        u = K @ x
+        J += x @ Q @ x + u @ R @ u
+        U.append(u)
+        x = A @ x + B @ u
+    return np.array(U), J + x @ Qf @ x
+
+
+@pytest.mark.parametrize("line_search,regularization,second_order", [
+    ("sequential", "state", False), ("parallel", "state", False),
+    ("sequential", "control", True)])
+def test_lq_matches_riccati(x64, line_search, regularization, second_order):
+    A, B, Q, R, Qf, x0 = _lq_problem(0)
+    U_star, J_star = _riccati(A, B, Q, R, Qf, x0, H_LQ)
+    cfg = PlannerConfig(horizon=H_LQ, max_iterations=50, tolerance=1e-13,
+                        line_search=line_search, regularization=regularization,
+                        second_order=second_order)
+    X, U, info = planner.ilqr(linear, quadratic, jnp.asarray(x0), jnp.zeros((H_LQ, M_LQ)), cfg,
+                              (jnp.asarray(A), jnp.asarray(B)),
+                              (jnp.asarray(Q), jnp.asarray(R), jnp.asarray(Qf)))
+    assert X.shape == (H_LQ + 1, N_LQ) and U.dtype == jnp.float64
+    np.testing.assert_allclose(U, U_star, atol=1e-5)
+    np.testing.assert_allclose(info.cost_final, J_star, rtol=1e-8)
+    assert bool(info.converged) and int(info.num_backward_failures) == 0
+    assert float(info.alpha) == 1.0  # exact Newton steps on an LQ problem
+
+
+def test_indefinite_cost_raises_mu_without_nan(x64):
+    """Negative curvature in u (l_uu = -2 I) makes Q_uu indefinite: the backward pass fails,
+    μ grows until μ_max and the initial (best) trajectory comes back, finite."""
+    A, B, Q, R, Qf, x0 = _lq_problem(1)
+    for reg in ("state", "control"):
+        cfg = PlannerConfig(horizon=H_LQ, regularization=reg)
+        U0 = 0.1 * jnp.ones((H_LQ, M_LQ))
+        X, U, info = planner.ilqr(linear, quadratic, jnp.asarray(x0), U0, cfg,
+                                  (jnp.asarray(A), 0.01 * jnp.asarray(B)),
+                                  (jnp.asarray(Q), -jnp.eye(M_LQ), jnp.asarray(Qf)))
+        assert int(info.num_backward_failures) >= 1
+        assert float(info.mu) > cfg.mu_max and not bool(info.converged)
+        assert np.all(np.isfinite(X)) and np.all(np.isfinite(U))
+        assert float(info.cost_final) <= float(info.cost_initial)
+
+
+# ---------------------------------------------------------------------- random nonlinear problems
+N_NL, M_NL, HID = 3, 2, 8
+
+
+def mlp_dynamics(p, x, u):
+    h = jnp.tanh(p["W1"] @ jnp.concatenate([x, u]) + p["b1"])
+    return x + 0.3 * jnp.tanh(p["W2"] @ h)
+
+
+def goal_cost(goal, x, u, t):
+    d = jnp.sum(costs.smooth_distance(x - goal))
+    return jnp.where(t == 10, 5.0 * d, d + 0.1 * jnp.sum(costs.u_shaped(u)))
+
+
+def _mlp_params(key, scale=1.5):
+    k1, k2, k3 = jax.random.split(key, 3)
+    return {"W1": scale * jax.random.normal(k1, (HID, N_NL + M_NL)),
+            "b1": jax.random.normal(k2, (HID,)),
+            "W2": scale * jax.random.normal(k3, (N_NL, HID))}
+
+
+def _batch(cfg, params, X0, U0, goals):
+    return jax.vmap(lambda x0, U, g: planner.ilqr(mlp_dynamics, goal_cost, x0, U, cfg, params, g))(
+        X0, U0, goals)
+
+
+@pytest.mark.parametrize("line_search", ["sequential", "parallel"])
+def test_line_search_never_increases_cost(x64, line_search):
+    cfg = PlannerConfig(horizon=10, line_search=line_search)
+    key = jax.random.PRNGKey(0)
+    for trial in range(3):
+        kp, kx, ku, kg, key = jax.random.split(key, 5)
+        params = _mlp_params(kp)
+        X0 = jax.random.normal(kx, (16, N_NL))
+        U0 = jax.random.normal(ku, (16, 10, M_NL))
+        goals = 2.0 * jax.random.normal(kg, (16, N_NL))
+        X, U, info = _batch(cfg, params, X0, U0, goals)
+        assert np.all(np.asarray(info.cost_final) <= np.asarray(info.cost_initial))
+        assert np.mean(np.asarray(info.cost_final) < np.asarray(info.cost_initial)) > 0.9
+        # The returned trajectory is the rollout of the returned controls, at the reported cost.
+        Xr = jax.vmap(lambda x0, U: planner.rollout(mlp_dynamics, params, x0, U))(X0, U)
+        np.testing.assert_allclose(X, Xr, atol=1e-10)
+        Jr = jax.vmap(lambda g, X, U: planner.trajectory_cost(goal_cost, g, X, U))(goals, X, U)
+        np.testing.assert_allclose(info.cost_final, Jr, rtol=1e-10)
+
+
+def test_vmap_equals_python_loop(x64):
+    # Few iterations: on these non-convex problems with mu -> 0, batched vs unbatched matmul
+    # rounding (1e-16) grows ~10x every couple of iterations (measured: 3e-10 after 8).
+    cfg = PlannerConfig(horizon=10, max_iterations=6)
+    kp, kx, kg = jax.random.split(jax.random.PRNGKey(1), 3)
+    params = _mlp_params(kp)
+    X0 = jax.random.normal(kx, (4, N_NL))
+    U0 = jnp.zeros((4, 10, M_NL))
+    goals = jax.random.normal(kg, (4, N_NL))
+    Xb, Ub, infob = _batch(cfg, params, X0, U0, goals)
+    for i in range(4):
+        X, U, info = planner.ilqr(mlp_dynamics, goal_cost, X0[i], U0[i], cfg, params, goals[i])
+        np.testing.assert_allclose(Ub[i], U, atol=1e-8)
+        np.testing.assert_allclose(Xb[i], X, atol=1e-8)
+        assert int(infob.iterations[i]) == int(info.iterations)
+        np.testing.assert_allclose(infob.cost_final[i], info.cost_final, rtol=1e-10)
+
+
+TRACES = []
+
+
+def counted_dynamics(p, x, u):
+    TRACES.append(1)  # runs only while tracing
+    return mlp_dynamics(p, x, u)
+
+
+def test_new_params_do_not_retrace():
+    cfg = PlannerConfig(horizon=10, max_iterations=3)
+    x0, U0, g = jnp.zeros(N_NL), jnp.zeros((10, M_NL)), jnp.ones(N_NL)
+    planner.ilqr(counted_dynamics, goal_cost, x0, U0, cfg, _mlp_params(jax.random.PRNGKey(2)), g)
+    n = len(TRACES)
+    assert n > 0
+    _, _, info = planner.ilqr(counted_dynamics, goal_cost, x0, U0, cfg,
+                              _mlp_params(jax.random.PRNGKey(3)), 2.0 * g)
+    assert len(TRACES) == n and int(info.iterations) >= 1
+
+
+def nan_region_dynamics(p, x, u):
+    """Linear dynamics that return NaN once x[0] > 0.5 (a 'hole' in a learned model)."""
+    xn = x + 0.2 * jnp.concatenate([u, u[:1]])
+    return jnp.where(xn[0] > 0.5, jnp.nan, xn)
+
+
+@pytest.mark.parametrize("line_search", ["sequential", "parallel"])
+def test_nan_dynamics_are_rejected(x64, line_search):
+    cfg = PlannerConfig(horizon=10, line_search=line_search)
+    goal = jnp.array([2.0, 1.0, 1.0])  # beyond the NaN boundary: full steps hit it
+    X, U, info = planner.ilqr(nan_region_dynamics, goal_cost, jnp.zeros(N_NL),
+                              jnp.zeros((10, M_NL)), cfg, (), goal)
+    assert np.all(np.isfinite(X)) and np.all(np.isfinite(U))
+    assert np.isfinite(float(info.cost_final))
+    assert float(info.cost_final) < float(info.cost_initial)
+    assert float(X[:, 0].max()) <= 0.5
+
+
+def test_nan_initial_trajectory_is_not_propagated(x64):
+    """An initial plan that already enters the NaN region costs +inf; the solver returns it
+    unchanged (its linearisation is NaN, so every backward pass fails) and never NaN costs."""
+    cfg = PlannerConfig(horizon=10)
+    _, _, info = planner.ilqr(nan_region_dynamics, goal_cost, jnp.zeros(N_NL),
+                              jnp.ones((10, M_NL)), cfg, (), jnp.zeros(N_NL))
+    assert float(info.cost_initial) == np.inf and not np.isnan(float(info.cost_final))
+
+
+# ---------------------------------------------------------------------- a nonlinear goal
+DT, H_PEND = 0.05, 60
+
+
+def pendulum(p, x, u):
+    th, w = x
+    w2 = w + DT * (-9.81 * jnp.sin(th) - 0.1 * w + 6.0 * jnp.tanh(u[0]))
+    return jnp.array([th + DT * w2, w2])
+
+
+def swingup_cost(goal, x, u, t):
+    return jnp.where(t == H_PEND, 50.0 * jnp.sum(costs.smooth_distance(x - goal)),
+                     0.01 * jnp.sum(costs.u_shaped(u)))
+
+
+@pytest.mark.parametrize("line_search", ["sequential", "parallel"])
+def test_pendulum_swing_up_reaches_goal(x64, line_search):
+    """Torque limit 6 < m g l = 9.81: the planner must pump energy to swing up."""
+    cfg = PlannerConfig(horizon=H_PEND, max_iterations=100, tolerance=1e-8,
+                        line_search=line_search)
+    X, U, info = planner.ilqr(pendulum, swingup_cost, jnp.zeros(2), jnp.zeros((H_PEND, 1)), cfg,
+                              (), jnp.array([jnp.pi, 0.0]))
+    assert abs(float(X[-1, 0]) - np.pi) < 0.1 and abs(float(X[-1, 1])) < 0.2
+    assert float(info.cost_final) < 0.1 * float(info.cost_initial)
+
+
+def random_policy(p, x, key):
+    return p * jax.random.normal(key, (M_LQ,))
+
+
+def test_policy_rollout_and_mpc(x64):
+    """Policy rollout gives a valid initial trajectory; MPC with shifted warm starts drives the
+    linear system to the origin and its executed trajectory is the system's rollout."""
+    A, B, Q, R, Qf, x0 = _lq_problem(2)
+    dp = (jnp.asarray(0.9 * A / np.abs(np.linalg.eigvals(A)).max()), jnp.asarray(B))
+    cp = (jnp.asarray(Q), jnp.asarray(R), jnp.asarray(Qf))
+    X, U = planner.policy_rollout(linear, dp, random_policy, 0.1, jnp.asarray(x0), H_LQ,
+                                  jax.random.PRNGKey(0))
+    assert X.shape == (H_LQ + 1, N_LQ) and U.shape == (H_LQ, M_LQ)
+    np.testing.assert_allclose(X, planner.rollout(linear, dp, jnp.asarray(x0), U), atol=1e-12)
+    cfg = PlannerConfig(horizon=H_LQ)
+    res = planner.mpc(linear, quadratic, jnp.asarray(x0), U, cfg, 20, dp, cp)
+    assert res.X.shape == (21, N_LQ) and res.info.iterations.shape == (20,)
+    assert float(jnp.linalg.norm(res.X[-1])) < 1e-2 * float(jnp.linalg.norm(res.X[0]))
+    np.testing.assert_allclose(res.X, planner.rollout(linear, dp, jnp.asarray(x0), res.U),
+                               atol=1e-10)
+    np.testing.assert_allclose(planner.shift_plan(U)[-2:], U[-1:].repeat(2, 0))
+
+
+def test_config_validation_of_planner_fields():
+    from dexjax.config import Config
+
+    with pytest.raises(ValueError, match="line_search"):
+        Config(planner=PlannerConfig(line_search="bogus")).validate()
+    Config(planner=dataclasses.replace(PlannerConfig(), line_search="parallel")).validate()
+
+
+# ---------------------------------------------------------------------- MJX reach task (slow)
+@pytest.mark.slow
+def test_ilqr_through_mjx_reach_lowers_cost():
+    envs = pytest.importorskip("dexjax.envs")
+    if not hasattr(envs, "make"):
+        pytest.skip("dexjax.envs.make not available yet")
+    env = envs.make("reach")
+    if not all(hasattr(env, a) for a in ("physics_state", "physics_dynamics", "physics_to_s")):
+        pytest.skip("reach env has no physics_* planner hooks yet")
+    state = env.reset(jax.random.PRNGKey(0))
+    x0 = env.physics_state(state)
+    goal = state.goal if hasattr(state, "goal") else state.info["goal"]
+    H = 5
+
+    def cost_fn(g, x, u, t):
+        return env.cost(env.physics_to_s(x, u), u, g)
+
+    cfg = PlannerConfig(horizon=H, max_iterations=3)
+    dyn_params = getattr(env, "physics_params", ())
+    X, U, info = planner.ilqr(env.physics_dynamics, cost_fn, x0, jnp.zeros((H, env.action_size)),
+                              cfg, dyn_params, goal)
+    assert np.all(np.isfinite(np.asarray(X)))
+    assert float(info.cost_final) < float(info.cost_initial)
+
+
+@pytest.mark.slow
+def test_fig10_tiny_runs(tmp_path):
+    pytest.importorskip("dexjax.envs")
+    root = Path(__file__).resolve().parents[1]
+    out = subprocess.run([sys.executable, str(root / "experiments" / "fig10_mpc.py"), "--tiny",
+                          "--out", str(tmp_path)], capture_output=True, text=True, timeout=3000)
+    if out.returncode == 3:  # the script's "env not ready" exit code
+        pytest.skip(out.stderr[-300:])
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert (tmp_path / "fig10a_paths.png").exists() and (tmp_path / "fig10a_errors.csv").exists()
