@@ -299,3 +299,120 @@ def test_update_jit_no_retrace_deterministic_and_finite(small_state):
     learn = small_state.replace(cfg=SACConfig(hidden_sizes=(8, 8), learn_temperature=True))
     s4, m4 = jax.jit(sac.update)(learn, real, hvat, jax.random.PRNGKey(5))
     assert float(s4.log_alpha) != 0.0 and float(s3.log_alpha) == 0.0
+
+
+# ------------------------------------------------------------------ learning on a point mass
+# 1-D point mass: x' = clip(x + 0.2 a, -2, 2), reward -|x' - g|, 20 steps, x0, g ~ U(-1, 1).
+# obs = [x, g]. On the evaluation set below the idle policy (a = 0) scores -14.4 per episode,
+# the optimal one (a = clip((g - x) / 0.2)) -1.52; the threshold -3 sits well between.
+T_EP, N_ENVS, STEP_SIZE, THRESHOLD = 20, 16, 0.2, -3.0
+
+
+def _pm_step(x, g, a):
+    x1 = jnp.clip(x + STEP_SIZE * a[..., 0], -2.0, 2.0)
+    return x1, -jnp.abs(x1 - g)
+
+
+def _pm_reset(key, n):
+    k1, k2 = jax.random.split(key)
+    return (jax.random.uniform(k1, (n,), minval=-1, maxval=1),
+            jax.random.uniform(k2, (n,), minval=-1, maxval=1))
+
+
+def _pm_transitions(x, g, a, x1, r, t):
+    z = jnp.zeros_like(x)
+    obs, nobs = jnp.stack([x, g], -1), jnp.stack([x1, g], -1)
+    return Transition(obs=obs, action=a, reward=r, next_obs=nobs, terminated=z,
+                      truncated=jnp.asarray(t == T_EP - 1, jnp.float32) + z, s=obs, next_s=nobs,
+                      goal=g[:, None], conf=jnp.ones_like(x))
+
+
+def _optimal_action(x, g):
+    return jnp.clip((g - x) / STEP_SIZE, -1.0, 1.0)[:, None]
+
+
+def _evaluate(policy, key):
+    x, g = _pm_reset(key, 64)
+
+    def body(carry, _):
+        x, ret = carry
+        x1, r = _pm_step(x, g, policy(jnp.stack([x, g], -1)))
+        return (x1, ret + r), None
+
+    (_, ret), _ = jax.lax.scan(body, (x, jnp.zeros_like(x)), None, length=T_EP)
+    return jnp.mean(ret)
+
+
+def _make_chunk(cfg, use_hvat, iters, warmup):
+    from dexjax import replay
+
+    def one(carry, _):
+        st, rb, hb, x, g, t, it, key = carry
+        key, k_act, k_rand, k_reset, k_s, k_u, k_h = jax.random.split(key, 7)
+        obs = jnp.stack([x, g], -1)
+        a = jnp.where(it < warmup, jax.random.uniform(k_rand, (N_ENVS, 1), minval=-1, maxval=1),
+                      sac.act(st, obs, k_act))
+        x1, r = _pm_step(x, g, a)
+        rb = replay.add(rb, _pm_transitions(x, g, a, x1, r, t))
+        if use_hvat:  # exact planner: optimal actions from random states, conf 1
+            hx, hg = _pm_reset(k_h, N_ENVS)
+            ha = _optimal_action(hx, hg)
+            hx1, hr = _pm_step(hx, hg, ha)
+            hb = replay.add(hb, _pm_transitions(hx, hg, ha, hx1, hr, jnp.zeros(())))
+        st = sac.update_normalizer(st, obs)
+        real, hv, valid = replay.sample_mixed(rb, hb if use_hvat else None, k_s, 128, 0.25)
+        add_g = lambda tr: None if tr is None else jax.tree_util.tree_map(  # noqa: E731
+            lambda y: y[None], tr)
+        st, _ = sac.update(st, add_g(real), add_g(hv), k_u, hvat_valid=valid)
+        done = t == T_EP - 1
+        rx, rg = _pm_reset(k_reset, N_ENVS)
+        x, g = jnp.where(done, rx, x1), jnp.where(done, rg, g)
+        return (st, rb, hb, x, g, (t + 1) % T_EP, it + 1, key), None
+
+    @jax.jit
+    def chunk(carry):
+        return jax.lax.scan(one, carry, None, length=iters)[0]
+
+    return chunk
+
+
+def _run(use_hvat, num_chunks, iters=100, warmup=25, seed=0):
+    from dexjax import replay
+
+    cfg = SACConfig(hidden_sizes=(64, 64))
+    key = jax.random.PRNGKey(seed)
+    k_init, k_env, key = jax.random.split(key, 3)
+    st = sac.init(k_init, cfg, 2, 1)
+    x, g = _pm_reset(k_env, N_ENVS)
+    example = jax.tree_util.tree_map(lambda y: y[0], _pm_transitions(x, g, x[:, None], x, x, 0))
+    carry = (st, replay.init(50_000, example), replay.init(50_000, example), x, g,
+             jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32), key)
+    chunk = _make_chunk(cfg, use_hvat, iters, warmup)
+    ev = jax.jit(lambda s, k: _evaluate(lambda o: sac.act(s, o, k, deterministic=True), k))
+    returns = []
+    for _ in range(num_chunks):
+        carry = chunk(carry)
+        returns.append(float(ev(carry[0], jax.random.PRNGKey(123))))
+    return returns
+
+
+def test_reference_returns_of_point_mass():
+    key = jax.random.PRNGKey(123)
+    idle = float(_evaluate(lambda o: jnp.zeros_like(o[:, :1]), key))  # a = 0: about -14.4
+    best = float(_evaluate(lambda o: _optimal_action(o[:, 0], o[:, 1]), key))  # about -1.52
+    assert idle < 4 * THRESHOLD and THRESHOLD / 2 > best > THRESHOLD / 1.5
+
+
+def test_plain_sac_learns_point_mass():
+    returns = _run(use_hvat=False, num_chunks=12)
+    print("plain SAC eval returns per 1600 env steps:", returns)
+    assert max(returns) > THRESHOLD
+
+
+@pytest.mark.slow
+def test_hvat_needs_no_more_samples():
+    plain = _run(use_hvat=False, num_chunks=12)
+    hvat = _run(use_hvat=True, num_chunks=12)
+    first = lambda rs: next((i for i, r in enumerate(rs) if r > THRESHOLD), len(rs))  # noqa
+    print("plain", plain, "hvat", hvat)
+    assert first(hvat) <= first(plain) < len(plain)

@@ -35,7 +35,8 @@ class LossBatch(NamedTuple):
 
     Attributes:
       obs, next_obs: ``[B, o]``; action: ``[B, a]``; reward, terminated: ``[B]``.
-      hvat: ``[B]`` 1.0 on HVAT rows (selects eq. 22's value target), 0.0 on real rows.
+      hvat: ``[B]`` 1.0 on HVAT rows (selects eq. 22's value target), 0.0 on real rows; None
+        when the batch has no HVAT rows (plain SAC: ``Q(s, a_data)`` is then never computed).
       mask: ``[B]`` 1.0 on real rows, ``hvat_valid`` on HVAT rows.
       critic_weight: ``[B]`` ``mask * conf`` on HVAT rows when confidence weighting is on,
         else ``mask`` (eq. 20).
@@ -84,8 +85,11 @@ def value_loss(value_params, batch: LossBatch, key, *, actor_params, critic_para
     mean, log_std = networks.actor(actor_params, batch.obs)
     a_pi, log_pi = sample_tanh_gaussian(mean, log_std, key)
     q_pi = jnp.min(networks.critic(critic_params, batch.obs, a_pi), axis=-1)
-    q_data = jnp.min(networks.critic(critic_params, batch.obs, batch.action), axis=-1)
-    q_mix = jnp.where(batch.hvat > 0, 0.5 * (q_pi + q_data), q_pi)
+    if batch.hvat is None:
+        q_mix = q_pi
+    else:
+        q_data = jnp.min(networks.critic(critic_params, batch.obs, batch.action), axis=-1)
+        q_mix = jnp.where(batch.hvat > 0, 0.5 * (q_pi + q_data), q_pi)
     v_hat = sg(q_mix - alpha * log_pi)
     v = networks.value(value_params, batch.obs)
     loss = _weighted_mean(batch.mask, 0.5 * (v - v_hat) ** 2, batch.mask)

@@ -161,7 +161,7 @@ def make_loss_batch(state: SACState, real: Transition, hvat: Transition | None,
         mask = jnp.concatenate([ones_r, valid])
         weight = jnp.concatenate([ones_r, w_h])
     else:
-        flag, mask, weight = 0.0 * ones_r, ones_r, ones_r
+        flag, mask, weight = None, ones_r, ones_r
     return losses.LossBatch(obs=norm(cat(lambda p: p.obs)), action=cat(lambda p: p.action),
                             reward=cat(lambda p: p.reward),
                             next_obs=norm(cat(lambda p: p.next_obs)),
