@@ -50,6 +50,10 @@ class ILQRInfo(NamedTuple):
     converged: jax.Array
     """True when the relative cost decrease or the expected decrease fell below
     ``cfg.tolerance``; False when the solve hit ``max_iterations`` or ``mu_max``."""
+    num_backward_passes: jax.Array
+    """Backward passes run (successful or not), int32; for FLOP counting."""
+    num_rollouts: jax.Array
+    """Closed-loop rollouts evaluated by the line searches, int32; for FLOP counting."""
 
 
 class _Trial(NamedTuple):
@@ -58,6 +62,7 @@ class _Trial(NamedTuple):
     U: jax.Array
     cost: jax.Array
     alpha: jax.Array
+    evals: jax.Array  # rollouts evaluated, int32
 
 
 class _SeqSearchCarry(NamedTuple):
@@ -69,6 +74,8 @@ class _InnerCarry(NamedTuple):
     mu: jax.Array
     delta: jax.Array
     failures: jax.Array
+    passes: jax.Array
+    rollouts: jax.Array
     small: jax.Array  # expected decrease below tolerance: converged, no step needed
     trial: _Trial
 
@@ -82,6 +89,8 @@ class _OuterCarry(NamedTuple):
     iteration: jax.Array
     alpha: jax.Array
     failures: jax.Array
+    passes: jax.Array
+    rollouts: jax.Array
     converged: jax.Array
     done: jax.Array
 
@@ -173,10 +182,10 @@ def _search_sequential(forward, cost_old, X, U, cfg: PlannerConfig, dtype) -> _T
         alpha = jnp.asarray(cfg.alpha_decay, dtype) ** (-c.index.astype(dtype))
         Xn, Un, cost = forward(alpha)
         found = cost < cost_old
-        return _SeqSearchCarry(c.index + 1, _Trial(found, Xn, Un, cost, alpha))
+        return _SeqSearchCarry(c.index + 1,
+                               _Trial(found, Xn, Un, cost, alpha, c.trial.evals + 1))
 
-    init = _SeqSearchCarry(jnp.zeros((), jnp.int32),
-                           _Trial(jnp.array(False), X, U, cost_old, jnp.zeros((), dtype)))
+    init = _SeqSearchCarry(jnp.zeros((), jnp.int32), _no_trial(X, U, cost_old, dtype))
     return lax.while_loop(cond, body, init).trial
 
 
@@ -191,7 +200,12 @@ def _search_parallel(forward, cost_old, X, U, cfg: PlannerConfig, dtype) -> _Tri
     best = jnp.argmin(costs)
     found = jnp.isfinite(costs[best])
     return _Trial(found, jnp.where(found, Xs[best], X), jnp.where(found, Us[best], U),
-                  jnp.where(found, costs[best], cost_old), jnp.where(found, alphas[best], 0.0))
+                  jnp.where(found, costs[best], cost_old), jnp.where(found, alphas[best], 0.0),
+                  jnp.asarray(cfg.num_parallel_alphas, jnp.int32))
+
+
+def _no_trial(X, U, cost, dtype) -> _Trial:
+    return _Trial(jnp.array(False), X, U, cost, jnp.zeros((), dtype), jnp.zeros((), jnp.int32))
 
 
 # ---------------------------------------------------------------------- μ schedule
@@ -249,19 +263,19 @@ def ilqr(dynamics_fn: DynamicsFn, cost_fn: CostFn, x0: jax.Array, U0: jax.Array,
             bp = backward_pass(lin, s.mu, cfg.regularization)
             expected = -(bp.dv1 + bp.dv2)
             small = bp.ok & (expected <= tol * jnp.abs(c.cost))
-            no_trial = _Trial(jnp.array(False), c.X, c.U, c.cost, jnp.zeros((), dtype))
             trial = lax.cond(bp.ok & ~small,
                              lambda: search(forward_for(bp), c.cost, c.X, c.U, cfg, dtype),
-                             lambda: no_trial)
+                             lambda: _no_trial(c.X, c.U, c.cost, dtype))
             mu_d, delta_d = _mu_decrease(s.mu, s.delta, cfg)
             mu_i, delta_i = _mu_increase(s.mu, s.delta, cfg)
             mu = jnp.where(small, s.mu, jnp.where(trial.found, mu_d, mu_i))
             delta = jnp.where(small, s.delta, jnp.where(trial.found, delta_d, delta_i))
             return _InnerCarry(mu.astype(dtype), delta.astype(dtype),
-                               s.failures + (~bp.ok).astype(jnp.int32), small, trial)
+                               s.failures + (~bp.ok).astype(jnp.int32), s.passes + 1,
+                               s.rollouts + trial.evals, small, trial)
 
-        init = _InnerCarry(c.mu, c.delta, c.failures, jnp.array(False),
-                           _Trial(jnp.array(False), c.X, c.U, c.cost, jnp.zeros((), dtype)))
+        init = _InnerCarry(c.mu, c.delta, c.failures, c.passes, c.rollouts, jnp.array(False),
+                           _no_trial(c.X, c.U, c.cost, dtype))
         return lax.while_loop(cond, body, init)
 
     def outer_cond(c: _OuterCarry):
@@ -278,14 +292,16 @@ def ilqr(dynamics_fn: DynamicsFn, cost_fn: CostFn, x0: jax.Array, U0: jax.Array,
             X=jnp.where(acc, s.trial.X, c.X), U=jnp.where(acc, s.trial.U, c.U),
             cost=jnp.where(acc, s.trial.cost, c.cost), mu=s.mu, delta=s.delta,
             iteration=c.iteration + 1, alpha=jnp.where(acc, s.trial.alpha, c.alpha),
-            failures=s.failures, converged=converged, done=converged | ~(acc | s.small))
+            failures=s.failures, passes=s.passes, rollouts=s.rollouts, converged=converged, done=converged | ~(acc | s.small))
 
     init = _OuterCarry(X=X0, U=U0, cost=cost0, mu=jnp.asarray(cfg.mu0, dtype),
                        delta=jnp.asarray(cfg.delta_star, dtype), iteration=jnp.zeros((), jnp.int32),
                        alpha=jnp.zeros((), dtype), failures=jnp.zeros((), jnp.int32),
+                       passes=jnp.zeros((), jnp.int32), rollouts=jnp.zeros((), jnp.int32),
                        converged=jnp.array(False), done=jnp.array(False))
     c = lax.while_loop(outer_cond, outer_body, init)
     info = ILQRInfo(iterations=c.iteration, alpha=c.alpha, mu=c.mu,
                     num_backward_failures=c.failures, cost_initial=cost0, cost_final=c.cost,
-                    converged=c.converged)
+                    converged=c.converged, num_backward_passes=c.passes,
+                    num_rollouts=c.rollouts)
     return c.X, c.U, info

@@ -1,0 +1,164 @@
+"""Batched adaptive iLQR on an MLP dynamics model (issue 4's benchmark).
+
+Batch 256 (16 with ``quick``) x horizon 15 x 20 iterations; MLP dynamics state 24, action 4,
+hidden 256-256 tanh (``x + MLP(x, u)``); smooth-distance goal cost plus U-shaped action cost.
+Both line searches. Peer: a straightforward reference iLQR written here (Python loop over
+iterations and line-search steps, jitted pieces, one problem at a time), timed on a few
+problems and extrapolated to the batch.
+
+FLOP count per problem (only useful work, from the solver's own counters in ``info``):
+  F      = 2 (d_in h1 + h1 h2 + h2 n)                 one MLP step, d_in = n + m
+  lin    = H (1 + n + m) F                            jacfwd: primal + (n+m) JVPs per step
+  bwd    = H (4 n^3 + 6 n^2 m + 4 n m^2 + m^3/3)      Q_xx, Q_uu, Q_ux, Cholesky, V update
+  roll   = H (F + 2 m n)                              closed-loop rollout (MLP + feedback)
+  total  = roll (initial) + iterations * lin + backward_passes * bwd + rollouts * roll
+Cost derivatives (O(H (n+m)^2)) are ignored. The machine's fp32 matmul rate is measured in the
+same run with a 2048^3 ``jnp.dot``.
+"""
+
+from __future__ import annotations
+
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from bench.common import row, time_fn
+from dexjax import planner
+from dexjax.config import PlannerConfig
+from dexjax.planner import costs
+
+N, M, H1, H2, HOR, ITERS = 24, 4, 256, 256, 15, 20
+
+
+def mlp(p, x, u):
+    h = jnp.tanh(p["W0"] @ jnp.concatenate([x, u]) + p["b0"])
+    h = jnp.tanh(p["W1"] @ h + p["b1"])
+    return x + 0.1 * (p["W2"] @ h)
+
+
+def cost(goal, x, u, t):
+    d = jnp.sum(costs.smooth_distance(x - goal))
+    return jnp.where(t == HOR, 10.0 * d, d + 0.1 * jnp.sum(costs.u_shaped(u)))
+
+
+def _params(key):
+    ks = jax.random.split(key, 3)
+    g = lambda k, o, i: jax.random.normal(k, (o, i)) / np.sqrt(i)  # noqa: E731
+    return {"W0": g(ks[0], H1, N + M), "b0": jnp.zeros(H1), "W1": g(ks[1], H2, H1),
+            "b1": jnp.zeros(H2), "W2": g(ks[2], N, H2)}
+
+
+def _flops(iters, passes, rollouts):
+    F = 2 * ((N + M) * H1 + H1 * H2 + H2 * N)
+    lin = HOR * (1 + N + M) * F
+    bwd = HOR * (4 * N**3 + 6 * N**2 * M + 4 * N * M**2 + M**3 / 3)
+    roll = HOR * (F + 2 * M * N)
+    return roll + iters * lin + passes * bwd + rollouts * roll
+
+
+def _matmul_gflops():
+    a = jax.random.normal(jax.random.PRNGKey(0), (2048, 2048), jnp.float32)
+    f = jax.jit(lambda a: a @ a)
+    t = time_fn(lambda: f(a), warmup=1, repeats=3)
+    return 2 * 2048**3 / t["median_s"] / 1e9
+
+
+# ---------------------------------------------------------------------- reference peer
+_lin = jax.jit(planner.linearize, static_argnums=(0, 1))
+_bwd = jax.jit(planner.backward_pass, static_argnums=(2,))
+_roll = jax.jit(planner.rollout, static_argnums=(0,))
+_cost = jax.jit(planner.trajectory_cost, static_argnums=(0,))
+
+
+@jax.jit
+def _closed(p, X, U, k, K, alpha):
+    def step(x, inp):
+        xr, ur, kt, Kt = inp
+        u = ur + alpha * kt + Kt @ (x - xr)
+        return mlp(p, x, u), (x, u)
+
+    xH, (Xs, Us) = jax.lax.scan(step, X[0], (X[:-1], U, k, K))
+    return jnp.concatenate([Xs, xH[None]]), Us
+
+
+def reference_ilqr(p, x0, U, goal, cfg: PlannerConfig):
+    """Textbook iLQR: Python loops, sequential line search, same μ schedule (Tassa 2012)."""
+    X = _roll(mlp, p, x0, U)
+    J = float(_cost(cost, goal, X, U))
+    mu, delta = cfg.mu0, cfg.delta_star
+    for _ in range(cfg.max_iterations):
+        lin = _lin(mlp, cost, p, goal, X, U)
+        accepted = False
+        while not accepted and mu <= cfg.mu_max:
+            bp = _bwd(lin, mu, "state")
+            if bool(bp.ok):
+                alpha = 1.0
+                while alpha >= cfg.alpha_min:
+                    Xn, Un = _closed(p, X, U, bp.k, bp.K, alpha)
+                    Jn = float(_cost(cost, goal, Xn, Un))
+                    if np.isfinite(Jn) and Jn < J:
+                        accepted = True
+                        break
+                    alpha /= cfg.alpha_decay
+            if accepted:
+                delta = min(1 / cfg.delta0, delta / cfg.delta0)
+                mu = mu * delta if mu * delta >= cfg.mu_min else 0.0
+            else:
+                delta = max(cfg.delta0, delta * cfg.delta0)
+                mu = max(cfg.mu_min, mu * delta)
+        if not accepted:
+            break
+        rel = (J - Jn) / abs(J)
+        X, U, J = Xn, Un, Jn
+        if rel <= cfg.tolerance:
+            break
+    return X, U, J
+
+
+def run(quick: bool) -> list[dict]:
+    batch = 16 if quick else 256
+    kp, kx, kg = jax.random.split(jax.random.PRNGKey(0), 3)
+    p = _params(kp)
+    X0 = jax.random.normal(kx, (batch, N))
+    G = jax.random.normal(kg, (batch, N))
+    U0 = jnp.zeros((batch, HOR, M))
+    peak = _matmul_gflops()
+    rows, size = [], f"B{batch}xH{HOR}xI{ITERS} mlp{N}+{M}-{H1}-{H2}"
+
+    # Peer: a few problems one at a time, extrapolated to the batch.
+    n_ref = 2 if quick else 4
+    cfg_ref = PlannerConfig(horizon=HOR, max_iterations=ITERS)
+    reference_ilqr(p, X0[0], U0[0], G[0], cfg_ref)  # compile
+    t0 = time.perf_counter()
+    ref_costs = [reference_ilqr(p, X0[i], U0[i], G[i], cfg_ref)[2] for i in range(n_ref)]
+    ref_s = (time.perf_counter() - t0) / n_ref * batch
+
+    for ls in ("sequential", "parallel"):
+        cfg = PlannerConfig(horizon=HOR, max_iterations=ITERS, line_search=ls)
+        solve = jax.jit(jax.vmap(lambda x0, U, g: planner.ilqr(mlp, cost, x0, U, cfg, p, g)))
+        t = time_fn(lambda: solve(X0, U0, G), warmup=1, repeats=2 if quick else 3)
+        _, _, info = solve(X0, U0, G)
+        fl = float(np.sum(_flops(np.asarray(info.iterations), np.asarray(info.num_backward_passes),
+                                 np.asarray(info.num_rollouts))))
+        gflops = fl / t["median_s"] / 1e9
+        rows.append(row(f"ilqr_{ls}", size, t["median_s"], batch / t["median_s"], "problems/s",
+                        peer="reference iLQR (python loops, 1 problem at a time)",
+                        peer_throughput=batch / ref_s,
+                        final_mean_cost=float(jnp.mean(info.cost_final)),
+                        initial_mean_cost=float(jnp.mean(info.cost_initial)),
+                        peer_mean_cost_first=float(np.mean(ref_costs)),
+                        ours_mean_cost_first=float(jnp.mean(info.cost_final[:n_ref])),
+                        mean_iterations=float(jnp.mean(info.iterations)),
+                        mean_rollouts=float(jnp.mean(info.num_rollouts)),
+                        gflops=gflops, matmul_gflops=peak, fraction_of_matmul=gflops / peak))
+    return rows
+
+
+if __name__ == "__main__":
+    import json
+    import sys
+
+    for r in run("--full" not in sys.argv):
+        print(json.dumps(r))
