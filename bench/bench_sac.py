@@ -125,7 +125,8 @@ def run(quick: bool) -> list[dict]:
                 peer_thr, "updates/s", batch=BATCH, updates_per_call=g, capacity=capacity)]
     for name, frac in (("plain", 0.0), ("hvat 0.25", 0.25)):
         fn = _ours(g, frac)
-        t = time_fn(lambda: fn(state, k_run, real_buf, hvat_buf), warmup=warmup, repeats=repeats)
+        t = time_fn(lambda fn=fn: fn(state, k_run, real_buf, hvat_buf), warmup=warmup,
+                    repeats=repeats)
         rows.append(row(f"sac update ({name})", f"B{BATCH} 256x256 G{g}", t["median_s"],
                         g / t["median_s"], "updates/s", peer="minimal SAC-v2 (no V net)",
                         peer_throughput=peer_thr, batch=BATCH, updates_per_call=g,

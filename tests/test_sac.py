@@ -173,7 +173,7 @@ def test_conf_zero_gives_sample_zero_gradient(small_state):
     other = batch._replace(reward=batch.reward.at[-1].set(1e3),
                            action=batch.action.at[-1].set(0.7))
     for x, y in zip(jax.tree_util.tree_leaves(pgrad(batch)),
-                    jax.tree_util.tree_leaves(pgrad(other))):
+                    jax.tree_util.tree_leaves(pgrad(other)), strict=True):
         np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-7)
     # Ablation: confidence weighting off ignores conf.
     off = small_state.replace(cfg=SACConfig(hidden_sizes=(8, 8), confidence_weighting=False))
@@ -287,7 +287,7 @@ def test_update_jit_no_retrace_deterministic_and_finite(small_state):
     assert int(s2.step) == 2 * g
     assert all(np.isfinite(float(v)) for v in m2.values())
     s1b, _ = f(small_state, real, hvat, jax.random.PRNGKey(3), jnp.array([0.0, 1.0, 1.0]))
-    for x, y in zip(jax.tree_util.tree_leaves(s1), jax.tree_util.tree_leaves(s1b)):
+    for x, y in zip(jax.tree_util.tree_leaves(s1), jax.tree_util.tree_leaves(s1b), strict=True):
         np.testing.assert_array_equal(x, y)
     # Target V moved by tau towards V, not onto it.
     tv = jax.tree_util.tree_leaves(s1.target_value_params)[0]
@@ -376,10 +376,10 @@ def _make_chunk(cfg, use_hvat, iters, warmup):
     return chunk
 
 
-def _run(use_hvat, num_chunks, iters=100, warmup=25, seed=0):
+def _run(use_hvat, num_chunks, iters=100, warmup=25, seed=0, cfg=None):
     from dexjax import replay
 
-    cfg = SACConfig(hidden_sizes=(64, 64))
+    cfg = cfg or SACConfig(hidden_sizes=(64, 64))
     key = jax.random.PRNGKey(seed)
     k_init, k_env, key = jax.random.split(key, 3)
     st = sac.init(k_init, cfg, 2, 1)
