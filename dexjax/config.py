@@ -203,6 +203,9 @@ class PPOConfig:
     """Rewards are multiplied by this before returns are computed."""
     init_log_std: float = -0.5
     """Initial log std of the state-independent Gaussian policy."""
+    normalize_observations: bool = False
+    """Running mean/std observation normalisation kept in the state (``dexjax.normalizer``);
+    statistics are refreshed after each update so a rollout and its update see the same ones."""
 
 
 @dataclasses.dataclass(frozen=True)

@@ -122,7 +122,7 @@ def aggregate_curves(curves, reps: int = 2000, size: float = 0.95, seed: int = 0
     c = np.asarray(curves, np.float64)
     c = c[:, None, :] if c.ndim == 2 else c
     res = [stratified_bootstrap_ci(c[..., j], stat, reps, size, seed) for j in range(c.shape[-1])]
-    point, lo, hi = (np.array(a) for a in zip(*res))
+    point, lo, hi = (np.array(a) for a in zip(*res, strict=True))
     return {"point": point, "lo": lo, "hi": hi}
 
 

@@ -160,21 +160,23 @@ def test_update_scan_equals_loop_and_is_deterministic():
     s_scan, metrics = upd(state, batch, jax.random.PRNGKey(2))
     s_again, _ = upd(state, batch, jax.random.PRNGKey(2))
     keys = jax.random.split(jax.random.PRNGKey(2), 3)
-    s_loop = state
+    s_loop, firsts = state, []
     for g in range(3):
-        s_loop, _ = jax.jit(ddpg.update)(
-            s_loop, jax.tree_util.tree_map(lambda x, g=g: x[g:g + 1], batch), keys[g])  # DDPG losses ignore the key
+        s_loop, _ = upd(s_loop, jax.tree_util.tree_map(lambda x, g=g: x[g:g + 1], batch),
+                        keys[g])  # DDPG losses ignore the key
+        firsts.append(s_loop)
     assert int(s_scan.step) == 3
     assert set(metrics) >= {"critic_loss", "actor_loss", "q", "target_q"}
     for a, b, c in zip(jax.tree_util.tree_leaves(s_scan), jax.tree_util.tree_leaves(s_again),
-                       jax.tree_util.tree_leaves(s_loop)):
+                       jax.tree_util.tree_leaves(s_loop), strict=True):
         np.testing.assert_array_equal(a, b)
         np.testing.assert_allclose(a, c, rtol=1e-5, atol=1e-6)
-    # targets move by tau towards the online nets: tau = 1 copies them
-    s1, _ = jax.jit(ddpg.update)(state.replace(cfg=DDPGConfig(hidden_sizes=(8,), tau=1.0)),
-                                 batch, jax.random.PRNGKey(2))
-    jax.tree_util.tree_map(np.testing.assert_array_equal, s1.target_critic_params,
-                           s1.critic_params)
+    # targets start equal to the online nets, then move by tau: t1 = tau c1 + (1 - tau) c0
+    s1, tau = firsts[0], cfg.tau
+    jax.tree_util.tree_map(
+        lambda t1, c1, c0: np.testing.assert_allclose(t1, tau * c1 + (1 - tau) * c0, rtol=1e-5,
+                                                      atol=1e-7),
+        s1.target_critic_params, s1.critic_params, state.critic_params)
 
 
 def test_act_range_and_determinism():

@@ -61,8 +61,8 @@ class PointMass:
         done = jnp.maximum(terminated, truncated) > 0
         new_pos, key = self._start(state.key)
         reset_pos = jnp.where(done, new_pos, pos)
-        return PointState(obs=reset_pos, reward=1.0 - dist, terminated=terminated, truncated=truncated,
-                          info={"final_obs": pos}, pos=reset_pos,
+        return PointState(obs=reset_pos, reward=1.0 - dist, terminated=terminated,
+                          truncated=truncated, info={"final_obs": pos}, pos=reset_pos,
                           t=jnp.where(done, 0, t), key=key)
 
 
@@ -236,6 +236,22 @@ def test_update_shapes_and_determinism():
     assert all(np.isfinite(float(v)) for v in m1.values())
     # first minibatch of the first epoch is on-policy: its ratio is 1, so KL starts near 0
     assert float(m1["approx_kl"]) < 0.1
+
+
+def test_observation_normalization_is_refreshed_after_update():
+    cfg = PPOConfig(hidden_sizes=(4,), num_epochs=1, num_minibatches=1,
+                    normalize_observations=True)
+    state = ppo.init(jax.random.PRNGKey(0), cfg, 2, 1)
+    obs = 3.0 + 2.0 * jax.random.normal(jax.random.PRNGKey(1), (5, 4, 2))
+    z = jnp.zeros((5, 4))
+    action, log_prob, value = ppo.act(state, obs, jax.random.PRNGKey(2))
+    rollout = ppo.Rollout(obs=obs, action=action, reward=z, terminated=z, truncated=z,
+                          log_prob=log_prob, value=value, next_obs=obs)
+    new, metrics = ppo.update(state, rollout, jax.random.PRNGKey(3))
+    assert float(new.obs_stats.count) == 20.0
+    np.testing.assert_allclose(new.obs_stats.mean, obs.reshape(20, 2).mean(0), rtol=1e-5)
+    # the update used the stats the rollout was collected with (empty = identity): ratio 1
+    assert float(metrics["approx_kl"]) < 1e-6
 
 
 def _train(algorithm, total_env_steps, **kw):

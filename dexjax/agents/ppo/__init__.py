@@ -4,8 +4,18 @@
 ``init`` / ``update`` / ``act`` are pure; see ``agent.py`` and ``losses.py``.
 """
 
-from dexjax.agents.ppo.agent import (ActorCritic, PPOState, Rollout, act, advantages, env_action,
-                                     init, loss, network, update)
+from dexjax.agents.ppo.agent import (
+                                     ActorCritic,
+                                     PPOState,
+                                     Rollout,
+                                     act,
+                                     advantages,
+                                     env_action,
+                                     init,
+                                     loss,
+                                     network,
+                                     update,
+)
 from dexjax.agents.ppo.losses import GAEOutput, gae, settings, surrogate_loss
 
 __all__ = ["PPOState", "Rollout", "ActorCritic", "init", "update", "act", "env_action", "loss",

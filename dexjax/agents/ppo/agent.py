@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
+from dexjax import normalizer
 from dexjax.agents.ppo import losses
 from dexjax.config import PPOConfig
 from dexjax.nets import MLP
@@ -82,10 +83,15 @@ def _optimizer(cfg: PPOConfig) -> optax.GradientTransformation:
 
 @struct.dataclass
 class PPOState:
-    """Params (policy + value + log_std), optimiser state, update counter, static config."""
+    """Params (policy + value + log_std), optimiser state, update counter, static config.
+
+    ``obs_stats`` holds running observation statistics; they are applied only when
+    ``cfg.normalize_observations`` (otherwise they are carried but unused).
+    """
 
     params: Params
     opt_state: optax.OptState
+    obs_stats: normalizer.RunningStats
     step: Array
     cfg: PPOConfig = struct.field(pytree_node=False)
     action_size: int = struct.field(pytree_node=False)
@@ -94,7 +100,8 @@ class PPOState:
 def init(key: PRNGKey, cfg: PPOConfig, obs_size: int, action_size: int) -> PPOState:
     params = network(cfg, action_size).init(key, jnp.zeros((1, obs_size)))
     return PPOState(params=params, opt_state=_optimizer(cfg).init(params),
-                    step=jnp.zeros((), jnp.int32), cfg=cfg, action_size=action_size)
+                    obs_stats=normalizer.init(obs_size), step=jnp.zeros((), jnp.int32), cfg=cfg,
+                    action_size=action_size)
 
 
 def env_action(action: Array) -> Array:
@@ -114,12 +121,19 @@ def act(state: PPOState, obs: Array, key: PRNGKey, deterministic: bool = False
       ``(action [..., act] raw (unclipped; pass through env_action), log_prob [...],
       value [...])``.
     """
-    mean, log_std, value = network(state.cfg, state.action_size).apply(state.params, obs)
+    mean, log_std, value = network(state.cfg, state.action_size).apply(
+        state.params, _normalize(state, obs))
     if deterministic:
         action = mean
     else:
         action = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape, mean.dtype)
     return action, losses.gaussian_log_prob(mean, log_std, action), value
+
+
+def _normalize(state: PPOState, obs: Array) -> Array:
+    if not state.cfg.normalize_observations:
+        return obs
+    return normalizer.normalize(state.obs_stats, obs, max_abs_value=10.0)
 
 
 def loss(params: Params, batch: dict, key: PRNGKey, *, cfg: PPOConfig, action_size: int
@@ -148,7 +162,8 @@ def advantages(state: PPOState, rollout: Rollout) -> losses.GAEOutput:
     ``pg_baseline=False``) all values are 0: pure discounted returns inside the rollout.
     """
     cfg, st = state.cfg, losses.settings(state.cfg)
-    _, _, next_values = network(cfg, state.action_size).apply(state.params, rollout.next_obs)
+    _, _, next_values = network(cfg, state.action_size).apply(
+        state.params, _normalize(state, rollout.next_obs))
     values = rollout.value
     if not st["baseline"]:
         values, next_values = jnp.zeros_like(values), jnp.zeros_like(next_values)
@@ -169,7 +184,8 @@ def update(state: PPOState, rollout: Rollout, key: PRNGKey) -> tuple[PPOState, M
     cfg, st = state.cfg, losses.settings(state.cfg)
     opt = _optimizer(cfg)
     gae_out = advantages(state, rollout)
-    flat = {"obs": rollout.obs, "action": rollout.action, "log_prob": rollout.log_prob,
+    flat = {"obs": _normalize(state, rollout.obs), "action": rollout.action,
+            "log_prob": rollout.log_prob,
             "advantages": gae_out.advantages, "returns": gae_out.returns}
     n = rollout.reward.shape[0] * rollout.reward.shape[1]
     flat = jax.tree_util.tree_map(lambda x: x.reshape((n,) + x.shape[2:]), flat)
@@ -197,4 +213,8 @@ def update(state: PPOState, rollout: Rollout, key: PRNGKey) -> tuple[PPOState, M
     metrics = jax.tree_util.tree_map(jnp.mean, metrics)
     metrics["advantage_mean"] = jnp.mean(gae_out.advantages)
     metrics["return_mean"] = jnp.mean(gae_out.returns)
-    return state.replace(params=params, opt_state=opt_state, step=state.step + 1), metrics
+    obs_stats = state.obs_stats
+    if cfg.normalize_observations:  # refreshed after the update: act and update saw the same
+        obs_stats = normalizer.update(obs_stats, rollout.obs.reshape((n,) + rollout.obs.shape[2:]))
+    return state.replace(params=params, opt_state=opt_state, obs_stats=obs_stats,
+                         step=state.step + 1), metrics
