@@ -21,11 +21,10 @@ kinematics pass (no sensor read-out, whose values lag one sub-step behind ``mjx.
 
 from __future__ import annotations
 
-import mujoco
-import numpy as np
-
 import jax
 import jax.numpy as jnp
+import mujoco
+import numpy as np
 from mujoco import mjx
 
 from dexjax.config import EnvConfig
@@ -68,8 +67,8 @@ def put_model(m: mujoco.MjModel, impl: str) -> mjx.Model:
     """``mjx.put_model`` with a clear error when the requested implementation is missing."""
     if impl == "warp":
         try:
-            import warp  # noqa: F401
             import mujoco_warp  # noqa: F401
+            import warp  # noqa: F401
         except ImportError as e:
             raise ValueError("env.impl='warp' needs the `warp-lang` and `mujoco-warp` packages "
                              f"(and a CUDA GPU); import failed: {e}. Use impl='jax'.") from e

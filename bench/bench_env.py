@@ -1,0 +1,80 @@
+"""Batched MJX env steps/s (reach, pointer) against MuJoCo C ``mj_step`` on one core.
+
+Ours: ``jit(scan(vmap(env.step)))`` over N envs with fixed random actions; throughput is
+control steps (env steps) per second summed over envs. Peer: the same MJCF with the same
+timestep and solver settings stepped by ``mujoco.mj_step`` in one Python thread, one control
+step = ``sim_substeps`` ``mj_step`` calls.
+"""
+
+from __future__ import annotations
+
+import time
+
+import jax
+import mujoco
+import numpy as np
+
+from bench.common import row, time_fn
+
+STEPS = 20  # control steps per timed scan
+
+
+def _ours(env, n: int, steps: int) -> float:
+    keys = jax.random.split(jax.random.PRNGKey(0), n)
+    st0 = jax.jit(jax.vmap(env.reset))(keys)
+    acts = jax.random.uniform(jax.random.PRNGKey(1), (steps, n, env.action_size),
+                              minval=-1.0, maxval=1.0)
+
+    @jax.jit
+    def rollout(st, acts):
+        def body(st, a):
+            st = jax.vmap(env.step)(st, a)
+            return st, ()
+        return jax.lax.scan(body, st, acts)[0].obs
+
+    t = time_fn(lambda: rollout(st0, acts), warmup=1, repeats=3)
+    return t["median_s"]
+
+
+def _peer(env, control_steps: int) -> float:
+    """Seconds for ``control_steps`` control steps of MuJoCo C on one core."""
+    m = env.mj_model
+    d = mujoco.MjData(m)
+    hand = env.hand
+    d.qpos[hand.hand_qpos] = [0, 0, 0.3, 0, 0, 0.3]
+    rng = np.random.default_rng(0)
+    mid, half = np.asarray(hand.ctrl_mid), np.asarray(hand.ctrl_half)
+    acts = rng.uniform(-1, 1, (control_steps, env.action_size))
+    t0 = time.perf_counter()
+    for a in acts:
+        d.ctrl[:] = mid + a * half
+        for _ in range(env.cfg.sim_substeps):
+            mujoco.mj_step(m, d)
+    return time.perf_counter() - t0
+
+
+def run(quick: bool) -> list[dict]:
+    import dexjax.envs as E
+
+    sizes = [1, 256] if quick else [1, 256, 4096]
+    rows = []
+    for task in E.TASKS:
+        env = E.make(task)
+        peer_steps = 2000 if quick else 20000
+        peer_s = _peer(env, peer_steps)
+        peer_tp = peer_steps / peer_s
+        for n in sizes:
+            steps = STEPS if n > 1 else 100
+            sec = _ours(env, n, steps)
+            rows.append(row(f"env_step/{task}", f"N={n}", sec, n * steps / sec, "steps/s",
+                            peer="mujoco C mj_step (1 core)", peer_throughput=peer_tp,
+                            sim_substeps=env.cfg.sim_substeps))
+    return rows
+
+
+if __name__ == "__main__":
+    import json
+    import sys
+
+    for r in run(quick="--quick" in sys.argv):
+        print(json.dumps(r))
