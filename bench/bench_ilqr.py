@@ -14,6 +14,13 @@ FLOP count per problem (only useful work, from the solver's own counters in ``in
   total  = roll (initial) + iterations * lin + backward_passes * bwd + rollouts * roll
 Cost derivatives (O(H (n+m)^2)) are ignored. The machine's fp32 matmul rate is measured in the
 same run with a 2048^3 ``jnp.dot``.
+
+Measured (CPU, 2 shared cores, quick mode, B=16): the vmapped kernel is *slower* per problem
+than the one-at-a-time peer (sequential 5.3 s vs peer 0.33 s for 16; parallel 2.9 s; 3-10% of
+the 30 GFLOP/s matmul rate). An unbatched solve takes 20 ms, B=4 96 ms, B=16 1.0 s: under vmap
+every nested while_loop runs until the slowest problem finishes (outer iterations, μ retries,
+line-search trials), so the cost is max-over-batch, not mean. Open: flatten the inner loops
+into one while_loop with a per-problem phase so batched problems stay in lockstep.
 """
 
 from __future__ import annotations
