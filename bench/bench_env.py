@@ -56,7 +56,10 @@ def _peer(env, control_steps: int) -> float:
 def run(quick: bool) -> list[dict]:
     import dexjax.envs as E
 
-    sizes = [1, 256] if quick else [1, 256, 4096]
+    import jax
+
+    on_gpu = jax.default_backend() == "gpu"
+    sizes = [1, 256] if quick else ([1, 256, 4096, 16384] if on_gpu else [1, 256, 4096])
     rows = []
     for task in E.TASKS:
         env = E.make(task)
@@ -68,7 +71,7 @@ def run(quick: bool) -> list[dict]:
             sec = _ours(env, n, steps)
             rows.append(row(f"env_step/{task}", f"N={n}", sec, n * steps / sec, "steps/s",
                             peer="mujoco C mj_step (1 core)", peer_throughput=peer_tp,
-                            sim_substeps=env.cfg.sim_substeps))
+                            sim_substeps=env.cfg.sim_substeps, batch=n))
     return rows
 
 

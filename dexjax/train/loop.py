@@ -106,7 +106,8 @@ def train(cfg: Config, resume: str | None = None) -> TrainResult:
     Args:
       cfg: the whole configuration; ``cfg.validate()`` runs before anything compiles.
       resume: a run folder written by an earlier call; training continues from its last
-        valid checkpoint with the config stored there (``cfg`` must match it).
+        valid checkpoint. ``cfg`` must equal the stored config except for
+        ``train.total_env_steps`` (which may grow to extend the run).
     """
     cfg.validate()
     if cfg.train.agent == "ppo":
@@ -119,9 +120,16 @@ def train(cfg: Config, resume: str | None = None) -> TrainResult:
     run_dir = _make_run_dir(cfg, resume)
     if resume is not None:
         stored = Config.from_json((run_dir / "config.json").read_text())
-        if stored != cfg:
-            raise ValueError(f"resume={resume!r}: the config differs from the stored one; "
-                             "resume with Config.from_json(open(run_dir/'config.json').read())")
+        # Only the budget may change on resume (extending a run); anything else would make
+        # the restored state inconsistent with the config.
+        same = stored.replace(**{"train.total_env_steps": cfg.train.total_env_steps,
+                                 "train.run_name": cfg.train.run_name,
+                                 "train.run_dir": cfg.train.run_dir})
+        if same != cfg:
+            diff = [f"{sec}.{k}" for sec, fields in cfg.to_dict().items()
+                    for k, v in fields.items() if same.to_dict()[sec][k] != v]
+            raise ValueError(f"resume={resume!r}: config differs from the stored one in "
+                             f"{diff}; only train.total_env_steps may change on resume")
     (run_dir / "config.json").write_text(cfg.to_json())
 
     t = cfg.train
@@ -147,7 +155,7 @@ def train(cfg: Config, resume: str | None = None) -> TrainResult:
     random_return = float(jnp.mean(evaluate_random()["return"]))
     logger = RunLogger(run_dir, tensorboard=t.tensorboard,
                        progress_total=num_chunks * steps_per_chunk if t.progress else None,
-                       append=resume is not None)
+                       resume_step=start_chunk * steps_per_chunk if resume else None)
     try:
         for chunk in range(start_chunk, num_chunks):
             t0 = time.perf_counter()

@@ -122,3 +122,96 @@ def train_onpolicy(env, cfg: PPOConfig, *, num_envs: int, total_env_steps: int, 
             row.update({k: float(v) for k, v in eval_fn(carry.agent).items()})
         history.append(row)
     return carry.agent, history
+
+
+# ---------------------------------------------------------------------- dexjax.train(cfg)
+class _PolicyAdapter:
+    """``agent.act(state, obs, key, deterministic) -> env action`` for the shared evaluator."""
+
+    @staticmethod
+    def act(state: ppo.PPOState, obs: Array, key: Array, deterministic: bool = True) -> Array:
+        return ppo.env_action(ppo.act(state, obs, key, deterministic)[0])
+
+
+def _init_seed(env, cfg: PPOConfig, num_envs: int, key: Array) -> Carry:
+    """One seed's ``Carry``; the key split matches ``train_onpolicy``'s."""
+    k_agent, k_env, k_loop = jax.random.split(key, 3)
+    agent = ppo.init(k_agent, cfg, env.observation_size, env.action_size)
+    env_state = jax.vmap(env.reset)(jax.random.split(k_env, num_envs))
+    return Carry(agent, env_state, k_loop, jnp.zeros((num_envs,), jnp.float32))
+
+
+def train_from_config(cfg) -> Any:
+    """``dexjax.train(cfg)`` for ``cfg.train.agent == "ppo"`` (PPO / A2C / PG by
+    ``cfg.ppo.algorithm``), with the off-policy loop's run folder and history format.
+
+    Seeds are vmapped in one jit (``cfg.train.num_seeds``; seed ``i`` starts from
+    ``split(PRNGKey(cfg.train.seed), S)[i]``). One chunk is ``round(chunk_length /
+    ppo.rollout_length)`` (at least 1) iterations of ``rollout_length * num_envs`` env steps,
+    i.e. about the off-policy chunk of ``chunk_length * num_envs`` env steps, so both kinds of
+    agent are evaluated on the same schedule when ``chunk_length`` is a multiple of
+    ``ppo.rollout_length``. Evaluation reuses ``dexjax.train.evaluate.make_evaluator``
+    (deterministic mean actions, fixed goals from ``cfg.train.seed``), so returns and the
+    random-policy reference are directly comparable with SAC / DDPG runs. No checkpoints and
+    no resume for on-policy runs.
+
+    Returns:
+      ``dexjax.train.loop.TrainResult`` whose ``state`` is the seed-stacked ``ppo.PPOState``.
+    """
+    import json
+
+    from dexjax import envs
+    from dexjax.envs.wrappers import AutoReset
+    from dexjax.logging import RunLogger, plot_learning_curve
+    from dexjax.train import evaluate as ev
+    from dexjax.train.loop import TrainResult, _make_run_dir
+
+    cfg.validate()
+    t, pc = cfg.train, cfg.ppo
+    run_dir = _make_run_dir(cfg, None)
+    (run_dir / "config.json").write_text(cfg.to_json())
+    env = AutoReset(envs.make(cfg.env.task, cfg=cfg.env))
+    eval_env = envs.make(cfg.env.task, cfg=cfg.env)
+    evaluate, evaluate_random = ev.make_evaluator(eval_env, _PolicyAdapter, t.eval_episodes,
+                                                  t.eval_episode_length, t.seed)
+    iters_per_chunk = max(1, round(t.chunk_length / pc.rollout_length))
+    steps_per_iter = pc.rollout_length * t.num_envs
+    steps_per_chunk = iters_per_chunk * steps_per_iter
+    num_chunks = max(1, -(-t.total_env_steps // steps_per_chunk))
+    keys = jax.random.split(jax.random.PRNGKey(t.seed), t.num_seeds)
+    carry = jax.jit(jax.vmap(lambda k: _init_seed(env, pc, t.num_envs, k)))(keys)
+    chunk_fn = jax.jit(jax.vmap(make_chunk(env, pc, iters_per_chunk)))
+    random_return = float(jnp.mean(evaluate_random()["return"]))
+    logger = RunLogger(run_dir, tensorboard=t.tensorboard,
+                       progress_total=num_chunks * steps_per_chunk if t.progress else None)
+    history: list[dict] = []
+    try:
+        for chunk in range(num_chunks):
+            t0 = time.perf_counter()
+            carry, metrics = chunk_fn(carry)
+            metrics = jax.device_get(metrics)
+            dt = time.perf_counter() - t0
+            finished = float(np.sum(metrics.pop("finished")))
+            finished_return = float(np.sum(metrics.pop("finished_return")))
+            row = {f"agent/{k}": float(np.mean(v)) for k, v in metrics.items()}
+            env_steps = (chunk + 1) * steps_per_chunk
+            row.update({"chunk": chunk, "env_steps": env_steps,
+                        "train/episode_return": (finished_return / finished if finished
+                                                 else float("nan")),
+                        "train/episodes": finished,
+                        "train/env_steps_per_s": steps_per_chunk * t.num_seeds / dt,
+                        "train/chunk_seconds": dt, "eval/random_return": random_return})
+            if (chunk + 1) % t.eval_every == 0 or chunk == num_chunks - 1:
+                row.update(ev.summarize(evaluate(carry.agent)))
+            history.append(row)
+            logger.log(env_steps, row)
+            logger.progress(env_steps, {"return": row.get("eval/return",
+                                                          row["train/episode_return"])})
+    finally:
+        logger.close()
+    keys_plot = [k for k in ("eval/return", "train/episode_return", "eval/random_return")
+                 if k in history[-1]]
+    plot_learning_curve(history, "env_steps", keys_plot, run_dir / "learning_curve.png")
+    (run_dir / "summary.json").write_text(json.dumps(history[-1], indent=2))
+    return TrainResult(state=carry.agent, history=history, run_dir=run_dir,
+                       random_return=random_return)

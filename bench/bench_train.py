@@ -1,0 +1,95 @@
+"""The whole train step: env steps/s of plain SAC and HVAT-SAC, and the time split.
+
+The split comes from configs that switch pieces off, all measured in the same process:
+
+* ``act``: warm-up forever (``lax.cond`` skips every update) -> acting + storing only;
+* ``plain``: act + K SAC updates (HVAT off);
+* ``hvat-model``: plain + dynamics rounds, planning never due (``plan_every`` huge);
+* ``hvat``: the full HVAT-SAC step (model rounds every M, planning every P).
+
+SAC time = plain - act; model time = hvat-model - plain; planning = hvat - hvat-model.
+The peer of ``hvat`` is ``plain`` (target on one H100/H200: hvat >= 0.5x plain).
+"""
+
+from __future__ import annotations
+
+import jax
+
+from bench.common import row, time_fn
+from dexjax.config import Config
+from dexjax.envs import make
+from dexjax.envs.wrappers import AutoReset
+from dexjax.train import step as step_lib
+
+
+def _cfg(num_envs: int, chunk: int, **over) -> Config:
+    base = {"train.num_envs": num_envs, "train.chunk_length": chunk,
+            "train.warmup_steps": 0, "train.total_env_steps": num_envs * chunk,
+            "replay.capacity": max(100_000, 4 * num_envs * chunk),
+            "train.tensorboard": False, "train.progress": False}
+    base.update(over)
+    return Config().replace(**base).validate()
+
+
+def _steps_per_s(cfg: Config, prefill_chunks: int) -> tuple[float, float]:
+    env = AutoReset(make(cfg.env.task, cfg=cfg.env))
+    init, train_step = step_lib.make(cfg, env)
+    state = jax.jit(init)(jax.random.PRNGKey(0))
+    for _ in range(prefill_chunks):  # fill buffers, fit the model once, so every piece runs
+        state, _ = step_lib.run_chunk(state, train_step, cfg.train.chunk_length)
+    holder = {"s": state}
+
+    def once():
+        holder["s"], m = step_lib.run_chunk(holder["s"], train_step, cfg.train.chunk_length)
+        return m
+
+    t = time_fn(once, warmup=1, repeats=3)
+    env_steps = cfg.train.num_envs * cfg.train.chunk_length
+    return t["median_s"], env_steps / t["median_s"]
+
+
+def run(quick: bool) -> list[dict]:
+    on_gpu = jax.default_backend() == "gpu"
+    if quick:
+        sizes, chunk = [8], 20
+    else:
+        sizes, chunk = ([1024, 4096], 100) if on_gpu else ([16, 64], 50)
+    rows = []
+    for task in ("reach", "pointer") if not quick else ("reach",):
+        for n in sizes:
+            common = {"env.task": task, "train.sac_updates_per_step": 4,
+                      "train.model_update_every": 10, "train.plan_every": 10,
+                      "train.plan_batch": min(n, 256)}
+            if quick:
+                common.update({"sac.hidden_sizes": (64, 64), "dynamics.hidden_size": 64,
+                               "planner.max_iterations": 5, "train.plan_batch": 8,
+                               "sac.batch_size": 64, "dynamics.batch_size": 64})
+            variants = {
+                "act": {"train.hvat": False, "train.warmup_steps": 10**9},
+                "plain": {"train.hvat": False},
+                "hvat-model": {"train.hvat": True, "train.plan_every": 10**9},
+                "hvat": {"train.hvat": True},
+            }
+            res = {}
+            for name, over in variants.items():
+                cfg = _cfg(n, chunk, **{**common, **over})
+                res[name] = _steps_per_s(cfg, prefill_chunks=2)
+            split = {
+                "act_s": res["act"][0],
+                "sac_s": res["plain"][0] - res["act"][0],
+                "model_s": res["hvat-model"][0] - res["plain"][0],
+                "plan_s": res["hvat"][0] - res["hvat-model"][0],
+            }
+            for name in ("plain", "hvat"):
+                peer = ("plain SAC step", res["plain"][1]) if name == "hvat" else \
+                    ("act only (env+store)", res["act"][1])
+                rows.append(row(f"train step {name} ({task})", f"{n} envs x {chunk}",
+                                res[name][0], res[name][1], "env steps/s", peer[0], peer[1],
+                                batch=n, **(split if name == "hvat" else {})))
+    return rows
+
+
+if __name__ == "__main__":
+    from bench.__main__ import print_table
+
+    print_table(run(quick=True))

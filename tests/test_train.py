@@ -1,0 +1,170 @@
+"""The trainer: no retrace, determinism, scan == loop, resume == uninterrupted, bad configs,
+switch smoke runs, HVAT buffer contents. Tiny sizes: compile time dominates on CPU, so the
+compiled step of the default tiny config is shared through module-scoped fixtures."""
+
+from __future__ import annotations
+
+import shutil
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import dexjax
+from dexjax.config import Config
+from dexjax.envs.wrappers import AutoReset
+from dexjax.train import step as step_lib
+
+
+def tiny(**over) -> Config:
+    """A config small enough to compile and run in seconds on 2 CPU cores."""
+    base = {
+        "env.episode_length": 20, "env.sim_substeps": 2,
+        "dynamics.hidden_size": 16, "dynamics.polar_channels": 4, "dynamics.batch_size": 16,
+        "planner.horizon": 3, "planner.max_iterations": 2,
+        "sac.hidden_sizes": (16, 16), "sac.batch_size": 16,
+        "replay.capacity": 512, "replay.hvat_capacity": 256,
+        "train.num_envs": 4, "train.warmup_steps": 16, "train.sac_updates_per_step": 1,
+        "train.model_update_every": 2, "train.model_updates_per_round": 1,
+        "train.plan_every": 3, "train.plan_batch": 4, "train.chunk_length": 8,
+        "train.total_env_steps": 64, "train.eval_episodes": 2, "train.eval_episode_length": 10,
+        "train.checkpoint_every": 1, "train.tensorboard": False, "train.progress": False,
+    }
+    base.update(over)
+    return Config().replace(**base).validate()
+
+
+@pytest.fixture(scope="module")
+def built():
+    cfg = tiny()
+    env = AutoReset(dexjax.envs.make(cfg.env.task, cfg=cfg.env))
+    init, train_step = step_lib.make(cfg, env)
+    return cfg, env, jax.jit(init), train_step
+
+
+def _chunk(state, train_step, n):
+    return step_lib.run_chunk(state, train_step, n)
+
+
+def test_no_retrace_and_determinism(built):
+    cfg, env, init, train_step = built
+    traces = []
+
+    def counted(ts):
+        traces.append(1)
+        return train_step(ts)
+
+    s = init(jax.random.PRNGKey(0))
+    s, m1 = _chunk(s, counted, 8)
+    n = len(traces)
+    s, m2 = _chunk(s, counted, 8)
+    assert len(traces) == n, "second chunk retraced the train step"
+    # Same seed -> bit-identical metrics; different seed -> different.
+    s_b = init(jax.random.PRNGKey(0))
+    s_b, m1b = _chunk(s_b, counted, 8)
+    for k in m1:
+        np.testing.assert_array_equal(np.asarray(m1[k]), np.asarray(m1b[k]), err_msg=k)
+    s_c = init(jax.random.PRNGKey(1))
+    _, m1c = _chunk(s_c, counted, 8)
+    assert not np.array_equal(np.asarray(m1["env/reward"]), np.asarray(m1c["env/reward"]))
+
+
+def test_scan_equals_python_loop(built):
+    cfg, env, init, train_step = built
+    s_scan, m_scan = _chunk(init(jax.random.PRNGKey(3)), train_step, 8)
+    step = jax.jit(train_step)
+    s = init(jax.random.PRNGKey(3))
+    rewards = []
+    for _ in range(8):
+        s, m = step(s)
+        rewards.append(np.asarray(m["env/reward"]))
+    np.testing.assert_allclose(np.stack(rewards), np.asarray(m_scan["env/reward"]),
+                               rtol=1e-5, atol=1e-6)
+    for a, b in zip(jax.tree.leaves(s_scan.seeds.agent), jax.tree.leaves(s.seeds.agent)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-5)
+
+
+def test_hvat_writes_finite_confident_transitions(built):
+    cfg, env, init, train_step = built
+    s = init(jax.random.PRNGKey(0))
+    s, m = _chunk(s, train_step, 8)
+    s, m = _chunk(s, train_step, 8)
+    hv = s.seeds.hvat
+    size = int(hv.size[0])
+    assert size > 0, "no HVAT transitions were written"
+    conf = np.asarray(hv.data.conf[0, :size])
+    assert np.isfinite(conf).all() and (conf >= 0).all() and (conf <= 1).all()
+    assert np.isfinite(np.asarray(hv.data.obs[0, :size])).all()
+    assert float(np.asarray(m["hvat/rounds"]).sum()) > 0
+
+
+def test_bad_config_raises_before_compiling(monkeypatch):
+    def boom(*a, **k):
+        raise AssertionError("compiled/built something before validating")
+
+    monkeypatch.setattr(step_lib, "make", boom)
+    with pytest.raises(ValueError, match="train.num_envs"):
+        dexjax.train(Config().replace(**{"train.num_envs": 0}))
+    with pytest.raises(ValueError, match="replay.hvat_fraction"):
+        dexjax.train(Config().replace(**{"replay.hvat_fraction": 2.0}))
+
+
+@pytest.mark.parametrize("hvat, chi", [(False, 0.4), (True, 0.0)])
+def test_switch_smoke(tmp_path, hvat, chi):
+    cfg = tiny(**{"train.hvat": hvat, "dynamics.chi": chi, "train.run_dir": str(tmp_path),
+                  "train.checkpoint_every": 0, "train.total_env_steps": 32})
+    res = dexjax.train(cfg)
+    last = res.history[-1]
+    assert np.isfinite(last["eval/return"])
+    assert all(np.isfinite(v) for k, v in last.items() if k.startswith("agent/"))
+    assert (res.run_dir / "metrics.jsonl").exists() and (res.run_dir / "config.json").exists()
+
+
+def test_resume_equals_uninterrupted(tmp_path):
+    # 2 chunks uninterrupted vs 1 chunk, stop, resume for the second: bit-identical on CPU.
+    full = tiny(**{"train.run_dir": str(tmp_path), "train.run_name": "full"})
+    res_full = dexjax.train(full)
+    half = tiny(**{"train.run_dir": str(tmp_path), "train.run_name": "half",
+                   "train.total_env_steps": 32})
+    dexjax.train(half)
+    res_resumed = dexjax.train(full.replace(**{"train.run_name": "half"}),
+                               resume=str(tmp_path / "half"))
+    for a, b in zip(jax.tree.leaves(res_full.state), jax.tree.leaves(res_resumed.state)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert [h["env_steps"] for h in res_resumed.history] == [32, 64]
+    assert res_full.history[-1]["eval/return"] == res_resumed.history[-1]["eval/return"]
+
+
+def test_corrupt_checkpoint_falls_back(tmp_path):
+    cfg = tiny(**{"train.run_dir": str(tmp_path), "train.run_name": "c"})
+    res = dexjax.train(cfg)
+    ckpt_dir = res.run_dir / "checkpoints"
+    steps = sorted(int(p.name) for p in ckpt_dir.iterdir() if p.name.isdigit())
+    assert len(steps) >= 2
+    # Cut the newest checkpoint's largest file in half (a write interrupted mid-way).
+    files = [f for f in (ckpt_dir / str(steps[-1])).rglob("*") if f.is_file()]
+    victim = max(files, key=lambda f: f.stat().st_size)
+    data = victim.read_bytes()
+    victim.write_bytes(data[: len(data) // 2])
+    from dexjax.checkpoint import Checkpointer
+
+    mgr = Checkpointer(ckpt_dir, max_to_keep=cfg.train.max_checkpoints)
+    with pytest.raises(Exception, match=str(steps[-1])):
+        mgr.restore(res.state, step=steps[-1])
+    _, _, extra = mgr.restore(res.state)
+    assert int(extra["chunk"]) == steps[-2]
+    shutil.rmtree(tmp_path, ignore_errors=True)
+
+
+@pytest.mark.slow
+def test_tiny_learning_run_beats_random(tmp_path):
+    cfg = Config().replace(**{
+        "train.run_dir": str(tmp_path), "train.hvat": False, "train.total_env_steps": 20_000,
+        "train.num_envs": 8, "train.warmup_steps": 1000, "train.chunk_length": 250,
+        "sac.hidden_sizes": (64, 64), "env.episode_length": 100, "train.eval_episodes": 8,
+        "train.eval_episode_length": 100, "train.checkpoint_every": 0,
+        "train.tensorboard": False, "train.progress": False}).validate()
+    res = dexjax.train(cfg)
+    final = res.history[-1]["eval/return"]
+    assert final > res.random_return + 0.3 * abs(res.random_return), (final, res.random_return)
