@@ -1,0 +1,427 @@
+"""Fig. 12 / Table 5: HVAT-SAC against SAC, PPO, DDPG, A2C and PG, plus the pointer ablations.
+
+For each task every method trains on the same env-step budget, with ``--seeds`` seeds (vmapped
+in one jit for every method: ``train.num_seeds``), evaluated every ``eval_interval`` env steps
+on the same fixed goals (``dexjax.train.evaluate``; goals from ``train.seed``, shared by all
+methods). The normalised score is ``(return - random) / (oracle - random)``: 0 = the uniform
+random policy (``eval/random_return``), 1 = iLQR-MPC on the true MJX dynamics on the same
+episodes (``experiments/oracle.py``, cached). Outputs under ``--out``
+(``experiments/results/compare/``):
+
+- ``runs/<task>/<method>.csv`` long-format curves (``env_steps, seed, return,
+  normalized``) and ``runs/<task>/<method>.json`` (config, wall time, device). A piece
+  already on disk is reused unless ``--force``, so the study can run in pieces
+  (one ``--tasks X --methods Y`` call each) and be aggregated by a final call.
+- ``table5_<task>.csv``: env steps and episodes (env steps / ``env.episode_length``, per seed)
+  to first reach normalised 0.25 / 0.5 / 0.75 / 0.9, IQM + 95 % stratified-bootstrap CI over
+  seeds (rliable), ``inf`` = not reached by the IQM, ``reached`` = fraction of seeds; plus the raw
+  return each threshold corresponds to.
+- ``final_<task>.csv``: final raw return and normalised score, IQM + CI.
+- ``target_<task>.csv``: the issue's target check, HVAT-SAC / SAC step ratio per threshold
+  and whether the CIs overlap.
+- ``fig12_<task>.png`` (IQM learning curves with 95 % CI bands) and, on pointer,
+  ``ablation_pointer.png`` / ``table5_ablation_pointer.csv`` for HVAT off (= plain SAC),
+  GAN off (``dynamics.chi = 0``) and confidence weighting off.
+- ``compare.md``, the human-readable summary; ``experiments/report.py`` turns the CSVs into
+  ``docs/RESULTS.md``.
+
+Budgets (``--tiny`` < default < ``--gpu-sized``); ``--env-steps`` overrides the budget:
+
+- ``--tiny``: CPU smoke test. Episodes of 25 steps, 2 sub-steps, nets of 16, 4 envs, eval every
+  200 env steps on 2 episodes, 2 000 env steps, oracle horizon 3 / 2 iterations. Numbers mean
+  nothing; it checks the pipeline.
+- default: a small CPU study (episodes of 100 steps, 16 envs, 20 000 env steps, eval every
+  1 600 steps on 4 episodes, oracle horizon 10 / 10 iterations).
+- ``--gpu-sized``: the real study. Paper-sized networks (Table 1: 2 x 256; PPO 2 x 64),
+  500-step episodes (Section 3.1), 32 envs for the off-policy agents with 16 SAC updates per
+  train step (update-to-data ratio 0.5), warm-up 10 000 steps, planner horizon 15 / 20
+  iterations (Table 3), HVAT every 25 train steps on 128 start states; on-policy agents 32 envs x
+  50-step rollouts (5 updates per eval interval); 400 000 env steps per method and task
+  (= 800 episodes of 500 steps; the paper's Table 5 needs <= 250 episodes), evaluation every
+  8 000 env steps on 16 episodes of 500 steps; oracle horizon 10 (the paper's MPC experiment),
+  20 iterations. Wall time on the GPU is not measured yet: run one (task, method) per command
+  and lower ``--env-steps`` if a piece exceeds the device's per-command limit.
+
+Usage::
+
+    python -m experiments compare --tiny --tasks pointer --seeds 2
+    python -m experiments compare --gpu-sized --tasks reach --methods hvat_sac --seeds 5
+    python -m experiments compare --gpu-sized --tasks reach,pointer --aggregate-only
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import math
+import shlex
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from experiments import stats  # noqa: E402
+
+THRESHOLDS = (0.25, 0.5, 0.75, 0.9)
+OUT = ROOT / "experiments" / "results" / "compare"
+
+METHODS: dict[str, dict] = {
+    "hvat_sac": {"train.agent": "sac", "train.hvat": True},
+    "sac": {"train.agent": "sac", "train.hvat": False},
+    "ppo": {"train.agent": "ppo", "train.hvat": False, "ppo.algorithm": "ppo"},
+    "ddpg": {"train.agent": "ddpg", "train.hvat": False},
+    "a2c": {"train.agent": "ppo", "train.hvat": False, "ppo.algorithm": "a2c"},
+    "pg": {"train.agent": "ppo", "train.hvat": False, "ppo.algorithm": "pg"},
+    "hvat_sac_no_gan": {"train.agent": "sac", "train.hvat": True, "dynamics.chi": 0.0},
+    "hvat_sac_no_conf": {"train.agent": "sac", "train.hvat": True,
+                         "sac.confidence_weighting": False},
+}
+MAIN = ("hvat_sac", "sac", "ppo", "ddpg", "a2c", "pg")
+ABLATIONS = ("hvat_sac", "sac", "hvat_sac_no_gan", "hvat_sac_no_conf")
+LABELS = {"hvat_sac": "HVAT-SAC (ours)", "sac": "SAC", "ppo": "PPO", "ddpg": "DDPG",
+          "a2c": "A2C", "pg": "PG", "hvat_sac_no_gan": "HVAT-SAC, GAN off (chi=0)",
+          "hvat_sac_no_conf": "HVAT-SAC, confidence weighting off"}
+ABLATION_LABELS = {**LABELS, "sac": "HVAT off (plain SAC)"}
+
+
+@dataclasses.dataclass(frozen=True)
+class Budget:
+    """One budget level; ``common`` applies to every method, the others by agent family."""
+
+    name: str
+    env_steps: int
+    eval_interval: int          # env steps between evaluations (same for every method)
+    offpolicy_envs: int
+    onpolicy_envs: int
+    common: dict
+    offpolicy: dict
+    onpolicy: dict
+    oracle_horizon: int
+    oracle_iterations: int
+
+
+TINY = Budget(
+    "tiny", 2_000, 200, 4, 4,
+    common={"env.episode_length": 25, "env.sim_substeps": 2, "train.eval_episodes": 2,
+            "train.eval_episode_length": 25},
+    offpolicy={"dynamics.hidden_size": 16, "dynamics.polar_channels": 4,
+               "dynamics.batch_size": 16, "planner.horizon": 3, "planner.max_iterations": 2,
+               "sac.hidden_sizes": (16, 16), "sac.batch_size": 16,
+               "ddpg.hidden_sizes": (16, 16), "ddpg.batch_size": 16,
+               "replay.capacity": 2048, "replay.hvat_capacity": 256,
+               "train.warmup_steps": 100, "train.sac_updates_per_step": 1,
+               "train.model_update_every": 5, "train.model_updates_per_round": 2,
+               "train.plan_every": 10, "train.plan_batch": 4},
+    onpolicy={"ppo.hidden_sizes": (16, 16), "ppo.rollout_length": 25,
+              "ppo.num_minibatches": 2, "ppo.num_epochs": 2},
+    oracle_horizon=3, oracle_iterations=2)
+
+DEFAULT = Budget(
+    "cpu-small", 20_000, 1_600, 16, 16,
+    common={"env.episode_length": 100, "train.eval_episodes": 4,
+            "train.eval_episode_length": 100},
+    offpolicy={"dynamics.hidden_size": 64, "sac.hidden_sizes": (64, 64),
+               "ddpg.hidden_sizes": (64, 64), "planner.horizon": 10,
+               "planner.max_iterations": 5, "replay.capacity": 50_000,
+               "replay.hvat_capacity": 20_000, "train.warmup_steps": 1_600,
+               "train.sac_updates_per_step": 4},
+    onpolicy={"ppo.rollout_length": 50},
+    oracle_horizon=10, oracle_iterations=10)
+
+GPU = Budget(
+    "gpu", 400_000, 8_000, 32, 32,
+    common={"env.episode_length": 500, "train.eval_episodes": 16,
+            "train.eval_episode_length": 500},
+    offpolicy={"train.sac_updates_per_step": 16, "train.warmup_steps": 10_000,
+               "train.model_update_every": 25, "train.model_updates_per_round": 50,
+               "train.plan_every": 25, "train.plan_batch": 128,
+               "replay.capacity": 1_000_000, "replay.hvat_capacity": 200_000},
+    onpolicy={"ppo.rollout_length": 50, "ppo.num_minibatches": 8, "ppo.num_epochs": 4},
+    oracle_horizon=10, oracle_iterations=20)
+
+
+def method_config(method: str, task: str, budget: Budget, seeds: int, env_steps: int,
+                  seed: int, run_dir: Path):
+    """The validated ``Config`` of one (task, method) piece."""
+    from dexjax.config import Config
+
+    over = dict(METHODS[method])
+    on = over["train.agent"] == "ppo"
+    envs = budget.onpolicy_envs if on else budget.offpolicy_envs
+    if budget.eval_interval % envs:
+        raise ValueError(f"eval interval {budget.eval_interval} is not a multiple of {envs} envs")
+    chunk = budget.eval_interval // envs
+    over.update(budget.common)
+    over.update(budget.onpolicy if on else budget.offpolicy)
+    if on and chunk % over.get("ppo.rollout_length", 64):
+        raise ValueError(f"chunk {chunk} is not a multiple of ppo.rollout_length")
+    over.update({"env.task": task, "train.num_envs": envs, "train.chunk_length": chunk,
+                 "train.num_seeds": seeds, "train.seed": seed,
+                 "train.total_env_steps": env_steps, "train.eval_every": 1,
+                 "train.checkpoint_every": 0 if on else 1, "train.tensorboard": False,
+                 "train.progress": False, "train.run_dir": str(run_dir),
+                 "train.run_name": f"{task}-{method}"})
+    if not over["train.hvat"]:
+        over.pop("dynamics.chi", None)
+    return Config().replace(**over).validate()
+
+
+# ---------------------------------------------------------------------- running pieces
+def run_piece(task: str, method: str, args, budget: Budget, out: Path) -> Path:
+    """Trains one (task, method) over all seeds; writes its long-format CSV and meta JSON."""
+    import jax
+
+    import dexjax
+
+    csv_path = out / "runs" / task / f"{method}.csv"
+    if csv_path.exists() and not args.force:
+        print(f"[compare] {task}/{method}: reusing {csv_path}")
+        return csv_path
+    cfg = method_config(method, task, budget, args.seeds, args.env_steps, args.seed,
+                        out / "train_runs")
+    print(f"[compare] {task}/{method}: training {args.seeds} seeds x {args.env_steps} env steps")
+    t0 = time.perf_counter()
+    res = dexjax.train(cfg)
+    wall = time.perf_counter() - t0
+    csv_path.parent.mkdir(parents=True, exist_ok=True)
+    with open(csv_path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["env_steps", "seed", "return", "random_return"])
+        for row in res.history:
+            for i in range(args.seeds):
+                r = row.get(f"eval/return/seed{i}", row.get("eval/return") if args.seeds == 1
+                            else None)
+                if r is not None:
+                    w.writerow([row["env_steps"], i, r, res.random_return])
+    meta = {"task": task, "method": method, "seeds": args.seeds, "env_steps": args.env_steps,
+            "budget": budget.name, "wall_s": wall, "device": jax.devices()[0].device_kind,
+            "run_dir": str(res.run_dir), "config": cfg.to_dict()}
+    csv_path.with_suffix(".json").write_text(json.dumps(meta, indent=2, default=str))
+    return csv_path
+
+
+def load_piece(path: Path) -> tuple[np.ndarray, np.ndarray, float]:
+    """``(steps [P], returns [seeds, P], random_return)`` of one piece's CSV."""
+    with open(path) as f:
+        rows = list(csv.DictReader(f))
+    steps = np.array(sorted({int(r["env_steps"]) for r in rows}))
+    seeds = sorted({int(r["seed"]) for r in rows})
+    ret = np.full((len(seeds), len(steps)), np.nan)
+    for r in rows:
+        ret[seeds.index(int(r["seed"])), np.searchsorted(steps, int(r["env_steps"]))] = \
+            float(r["return"])
+    return steps, ret, float(rows[0]["random_return"])
+
+
+def oracle_for(task: str, budget: Budget, args, out_cfg) -> dict:
+    from experiments.oracle import oracle
+
+    t = out_cfg.train
+    return oracle(out_cfg.env, t.seed, t.eval_episodes, t.eval_episode_length,
+                  budget.oracle_horizon, budget.oracle_iterations, force=args.force_oracle)
+
+
+# ---------------------------------------------------------------------- aggregation
+def _fmt(point: float, lo: float, hi: float, digits: int = 0) -> str:
+    if not math.isfinite(point):
+        return "not reached"
+    f = (lambda v: "inf" if not math.isfinite(v) else f"{v:.{digits}f}")
+    return f"{f(point)} [{f(lo)}, {f(hi)}]"
+
+
+def aggregate(task: str, methods, args, budget: Budget, out: Path, tag: str = "") -> dict:
+    """Tables and figure of one task over the ``methods`` whose pieces exist."""
+    pieces = {m: out / "runs" / task / f"{m}.csv" for m in methods}
+    pieces = {m: p for m, p in pieces.items() if p.exists()}
+    if not pieces:
+        print(f"[compare] {task}: no pieces yet for {list(methods)}")
+        return {}
+    cfg0 = method_config("sac", task, budget, args.seeds, args.env_steps, args.seed, out)
+    orc = oracle_for(task, budget, args, cfg0)
+    ep_len = cfg0.env.episode_length
+    curves, table, final = {}, [], []
+    for m, p in pieces.items():
+        steps, ret, rnd = load_piece(p)
+        if abs(rnd - orc["random_return"]) > 1e-3 * max(1.0, abs(rnd)):
+            print(f"[compare] warning: {task}/{m} random return {rnd:.3f} != oracle file's "
+                  f"{orc['random_return']:.3f} (different eval episodes?)")
+        norm = stats.normalized_score(ret, rnd, orc["return"])
+        curves[m] = (steps, norm, stats.aggregate_curves(norm, reps=args.reps))
+        for row in stats.crossing_table(steps, norm, THRESHOLDS, reps=args.reps):
+            raw = rnd + row["threshold"] * (orc["return"] - rnd)
+            table.append({"task": task, "method": m, "threshold": row["threshold"],
+                          "raw_return_at_threshold": raw, "steps_iqm": row["iqm"],
+                          "steps_lo": row["lo"], "steps_hi": row["hi"],
+                          "episodes_iqm": row["iqm"] / ep_len, "episodes_lo": row["lo"] / ep_len,
+                          "episodes_hi": row["hi"] / ep_len, "reached": row["reached"],
+                          "seeds": norm.shape[0]})
+        fr = stats.stratified_bootstrap_ci(ret[:, -1], reps=args.reps)
+        fn = stats.stratified_bootstrap_ci(norm[:, -1], reps=args.reps)
+        final.append({"task": task, "method": m, "env_steps": int(steps[-1]),
+                      "return_iqm": fr[0], "return_lo": fr[1], "return_hi": fr[2],
+                      "normalized_iqm": fn[0], "normalized_lo": fn[1], "normalized_hi": fn[2],
+                      "random_return": rnd, "oracle_return": orc["return"],
+                      "seeds": norm.shape[0]})
+    name = f"{tag}{task}"
+    _write_csv(out / f"table5_{name}.csv", table)
+    _write_csv(out / f"final_{name}.csv", final)
+    labels = ABLATION_LABELS if tag else LABELS
+    _plot(curves, labels, out / (f"ablation_{task}.png" if tag else f"fig12_{task}.png"),
+          f"{task}: normalised score (0 = random, 1 = iLQR-MPC oracle), IQM and 95% CI")
+    target = _target(task, table) if not tag else []
+    if target:
+        _write_csv(out / f"target_{task}.csv", target)
+    return {"table": table, "final": final, "target": target, "oracle": orc}
+
+
+def _target(task: str, table: list[dict]) -> list[dict]:
+    """The issue's target: HVAT-SAC steps <= 0.6x SAC's, CIs apart at the two hardest levels."""
+    by = {(r["method"], r["threshold"]): r for r in table}
+    rows = []
+    for th in THRESHOLDS:
+        h, s = by.get(("hvat_sac", th)), by.get(("sac", th))
+        if h is None or s is None:
+            continue
+        ratio = (h["steps_iqm"] / s["steps_iqm"]
+                 if math.isfinite(h["steps_iqm"]) and math.isfinite(s["steps_iqm"])
+                 else float("nan"))
+        apart = h["steps_hi"] < s["steps_lo"]
+        rows.append({"task": task, "threshold": th, "hvat_sac_steps": h["steps_iqm"],
+                     "sac_steps": s["steps_iqm"], "ratio": ratio,
+                     "ratio_ok": bool(math.isfinite(ratio) and ratio <= 0.6),
+                     "ci_non_overlapping": bool(apart)})
+    return rows
+
+
+def _write_csv(path: Path, rows: list[dict]) -> None:
+    if not rows:
+        return
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+
+
+def _plot(curves: dict, labels: dict, path: Path, title: str) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for m, (steps, _, agg) in curves.items():
+        (line,) = ax.plot(steps, agg["point"], label=labels.get(m, m),
+                          lw=2.5 if m == "hvat_sac" else 1.5)
+        lo, hi = np.nan_to_num(agg["lo"], posinf=np.nan), np.nan_to_num(agg["hi"], posinf=np.nan)
+        ax.fill_between(steps, lo, hi, color=line.get_color(), alpha=0.2)
+    for th in THRESHOLDS:
+        ax.axhline(th, color="grey", lw=0.5, ls=":")
+    ax.set_xlabel("env steps (per seed)")
+    ax.set_ylabel("normalised score")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write_markdown(results: dict, args, budget: Budget, out: Path) -> None:
+    import jax
+
+    md = [f"# Comparison (Fig. 12 / Table 5): budget `{budget.name}`", "",
+          f"Command: `python -m experiments compare {shlex.join(args.argv)}`  ",
+          f"Device: {jax.devices()[0].device_kind}; seeds: {args.seeds}; env steps per method "
+          f"and seed: {args.env_steps}; eval every {budget.eval_interval} env steps.", ""]
+    if budget.name == "tiny":
+        md += ["**Tiny smoke budget: these numbers say nothing about the paper's claim.**", ""]
+    for key, res in results.items():
+        if not res:
+            continue
+        orc = res["oracle"]
+        md += [f"## {key}", "", f"Oracle (iLQR-MPC, true dynamics, horizon {orc['horizon']}, "
+               f"{orc['iterations']} it.) return {orc['return']:.2f}; random "
+               f"{orc['random_return']:.2f}.", "",
+               "| method | " + " | ".join(f"steps to {t}" for t in THRESHOLDS) + " |",
+               "|---|" + "---|" * len(THRESHOLDS)]
+        rows = {}
+        for r in res["table"]:
+            rows.setdefault(r["method"], {})[r["threshold"]] = r
+        for m, rr in rows.items():
+            md.append(f"| {m} | " + " | ".join(
+                _fmt(rr[t]["steps_iqm"], rr[t]["steps_lo"], rr[t]["steps_hi"])
+                + f" ({rr[t]['reached']:.0%})" for t in THRESHOLDS) + " |")
+        md += ["", "| method | final return IQM [95% CI] | final normalised |", "|---|---|---|"]
+        for r in res["final"]:
+            ret = _fmt(r["return_iqm"], r["return_lo"], r["return_hi"], 2)
+            nrm = _fmt(r["normalized_iqm"], r["normalized_lo"], r["normalized_hi"], 3)
+            md.append(f"| {r['method']} | {ret} | {nrm} |")
+        md.append("")
+    (out / "compare.md").write_text("\n".join(md) + "\n")
+    print("\n".join(md))
+
+
+# ---------------------------------------------------------------------- CLI
+def main(argv=None) -> dict:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--tasks", default="reach,pointer")
+    p.add_argument("--methods", default=",".join(MAIN),
+                   help=f"comma list from {list(METHODS)}")
+    p.add_argument("--ablations", default="on", choices=("on", "off"),
+                   help="also run the pointer ablations when pointer is among --tasks")
+    p.add_argument("--seeds", type=int, default=5)
+    p.add_argument("--seed", type=int, default=0, help="root seed (also fixes the eval goals)")
+    p.add_argument("--env-steps", type=int, default=None)
+    p.add_argument("--tiny", action="store_true")
+    p.add_argument("--gpu-sized", action="store_true")
+    p.add_argument("--out", default=str(OUT))
+    p.add_argument("--reps", type=int, default=2000, help="bootstrap replicates")
+    p.add_argument("--force", action="store_true", help="retrain pieces already on disk")
+    p.add_argument("--force-oracle", action="store_true")
+    p.add_argument("--aggregate-only", action="store_true", help="no training; tables + plots")
+    args = p.parse_args(argv)
+    args.argv = argv
+    if args.tiny and args.gpu_sized:
+        p.error("--tiny and --gpu-sized exclude each other")
+    budget = TINY if args.tiny else GPU if args.gpu_sized else DEFAULT
+    if args.env_steps is None:
+        args.env_steps = budget.env_steps
+    if args.tiny and "--seeds" not in argv:
+        args.seeds = 2
+    if args.tiny and "--tasks" not in argv:
+        args.tasks = "pointer"
+    tasks = [t for t in args.tasks.split(",") if t]
+    methods = [m for m in args.methods.split(",") if m]
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown:
+        p.error(f"unknown methods {unknown}; choose from {list(METHODS)}")
+    ablations = args.ablations == "on"
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    todo = [(t, m) for t in tasks for m in methods]
+    if ablations and "pointer" in tasks:
+        todo += [("pointer", m) for m in ABLATIONS if ("pointer", m) not in todo]
+    if not args.aggregate_only:
+        for t, m in todo:
+            run_piece(t, m, args, budget, out)
+    results = {}
+    for t in tasks:
+        results[t] = aggregate(t, methods, args, budget, out)
+    if "pointer" in tasks and ablations:
+        results["pointer (ablations)"] = aggregate("pointer", ABLATIONS, args, budget, out,
+                                                   tag="ablation_")
+    (out / "meta.json").write_text(json.dumps(
+        {"argv": argv, "budget": budget.name, "seeds": args.seeds, "env_steps": args.env_steps,
+         "eval_interval": budget.eval_interval, "tasks": tasks, "methods": methods},
+        indent=2))
+    write_markdown(results, args, budget, out)
+    return results
+
+
+if __name__ == "__main__":
+    main()
