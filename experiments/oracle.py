@@ -42,8 +42,10 @@ CACHE = ROOT / "experiments" / "results" / "oracle"
 
 
 def cache_path(env_cfg: EnvConfig, seed: int, episodes: int, length: int, horizon: int,
-               iterations: int, cache_dir: Path = CACHE) -> Path:
-    """JSON file of one oracle measurement (the env config enters through a short hash)."""
+               iterations: int, cache_dir: Path | None = None) -> Path:
+    """JSON file of one oracle measurement (the env config enters through a short hash);
+    ``cache_dir`` defaults to the module's ``CACHE``."""
+    cache_dir = CACHE if cache_dir is None else cache_dir
     h = hashlib.sha1(json.dumps(dataclasses.asdict(env_cfg), sort_keys=True).encode())
     return Path(cache_dir) / (f"{env_cfg.task}_seed{seed}_E{episodes}_L{length}_H{horizon}"
                               f"_it{iterations}_{h.hexdigest()[:8]}.json")
@@ -77,7 +79,7 @@ def make_episode(env, length: int, pcfg: PlannerConfig):
 
 
 def oracle(env_cfg: EnvConfig, seed: int, episodes: int, length: int, horizon: int = 10,
-           iterations: int = 20, force: bool = False, cache_dir: Path = CACHE) -> dict:
+           iterations: int = 20, force: bool = False, cache_dir: Path | None = None) -> dict:
     """Mean iLQR-MPC return on the trainer's evaluation episodes (cached).
 
     Args:

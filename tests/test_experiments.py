@@ -1,0 +1,102 @@
+"""Experiment scripts end to end at tiny budgets (slow-marked), and ``train_from_config``.
+
+The slow tests write into ``tmp_path`` so they never touch ``experiments/results``; the oracle
+cache is pointed there too. Each script must leave its PNG, CSV and Markdown behind.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tests"))
+
+from test_train import tiny  # noqa: E402
+
+import dexjax  # noqa: E402
+
+
+def test_train_from_config_ppo_tiny(tmp_path):
+    """``dexjax.train`` dispatches PPO configs: seeds vmapped, the off-policy history format,
+    the shared random reference, a run folder with config + metrics."""
+    cfg = tiny(**{"train.agent": "ppo", "train.hvat": False, "train.num_seeds": 2,
+                  "ppo.rollout_length": 8, "ppo.hidden_sizes": (16, 16),
+                  "ppo.num_minibatches": 2, "ppo.num_epochs": 1,
+                  "train.run_dir": str(tmp_path)})
+    res = dexjax.train(cfg)
+    assert [h["env_steps"] for h in res.history] == [32, 64]
+    last = res.history[-1]
+    for k in ("eval/return", "eval/return/seed0", "eval/return/seed1", "eval/random_return",
+              "eval/distance_final", "train/episode_return"):
+        assert k in last, k
+    assert math.isfinite(last["eval/return"])
+    np.testing.assert_allclose(last["eval/return"],
+                               (last["eval/return/seed0"] + last["eval/return/seed1"]) / 2,
+                               rtol=1e-5)
+    assert last["eval/random_return"] == res.random_return
+    assert (res.run_dir / "config.json").exists() and (res.run_dir / "metrics.jsonl").exists()
+    assert dexjax.Config.from_json((res.run_dir / "config.json").read_text()) == cfg
+    # Seed-stacked PPO state.
+    import jax
+    assert jax.tree_util.tree_leaves(res.state.params)[0].shape[0] == 2
+
+
+def test_experiments_runner_lists_scripts(capsys):
+    from experiments.__main__ import main, scripts
+
+    found = scripts()
+    assert {"compare", "oracle", "fig14_pointer", "report"} <= set(found)
+    main([])
+    assert "compare" in capsys.readouterr().out
+
+
+@pytest.fixture
+def oracle_cache(tmp_path, monkeypatch):
+    from experiments import oracle
+
+    monkeypatch.setattr(oracle, "CACHE", tmp_path / "oracle")
+    return tmp_path / "oracle"
+
+
+@pytest.mark.slow
+def test_oracle_tiny_is_cached(oracle_cache):
+    from experiments import oracle
+
+    res = oracle.main(["--tiny"])
+    assert math.isfinite(res["return"]) and len(res["returns"]) == 2
+    files = list(oracle_cache.glob("pointer_seed0_E2_L25_H3_it2_*.json"))
+    assert len(files) == 1
+    assert json.loads(files[0].read_text())["return"] == res["return"]
+
+
+@pytest.mark.slow
+def test_compare_and_report_tiny(tmp_path, oracle_cache):
+    from experiments import compare, report
+
+    out = tmp_path / "compare"
+    compare.main(["--tiny", "--tasks", "pointer", "--methods", "hvat_sac,sac,ppo",
+                  "--ablations", "off", "--out", str(out), "--reps", "200"])
+    for f in ("fig12_pointer.png", "table5_pointer.csv", "final_pointer.csv",
+              "target_pointer.csv", "compare.md", "runs/pointer/ppo.csv"):
+        assert (out / f).exists(), f
+    rows = (out / "table5_pointer.csv").read_text().splitlines()
+    assert len(rows) == 1 + 3 * 4  # header + methods x thresholds
+    md = report.build(out, tmp_path / "nofig14", tmp_path / "RESULTS.md")
+    assert "Tiny smoke budget" in md and "Table 5" in md
+
+
+@pytest.mark.slow
+def test_fig14_pointer_tiny(tmp_path):
+    from experiments import fig14_pointer
+
+    res = fig14_pointer.main(["--tiny", "--out", str(tmp_path)])
+    for f in ("fig14_pointer.png", "fig14_angles.csv", "fig14.md"):
+        assert (tmp_path / f).exists(), f
+    assert math.isfinite(res["final_abs_error_deg"])
