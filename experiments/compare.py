@@ -164,7 +164,7 @@ def method_config(method: str, task: str, budget: Budget, seeds: int, env_steps:
     over.update({"env.task": task, "train.num_envs": envs, "train.chunk_length": chunk,
                  "train.num_seeds": seeds, "train.seed": seed,
                  "train.total_env_steps": env_steps, "train.eval_every": 1,
-                 "train.checkpoint_every": 0 if on else 1, "train.tensorboard": False,
+                 "train.checkpoint_every": 0 if on else 10**9, "train.tensorboard": False,
                  "train.progress": False, "train.run_dir": str(run_dir),
                  "train.run_name": f"{task}-{method}"})
     if not over["train.hvat"]:
