@@ -147,8 +147,9 @@ GPU = Budget(
 
 
 def method_config(method: str, task: str, budget: Budget, seeds: int, env_steps: int,
-                  seed: int, run_dir: Path):
-    """The validated ``Config`` of one (task, method) piece."""
+                  seed: int, run_dir: Path, checkpoint: bool = False):
+    """The validated ``Config`` of one (task, method) piece (``checkpoint``: save the final
+    off-policy state, e.g. for ``fig14_pointer.py --run-dir``)."""
     from dexjax.config import Config
 
     over = dict(METHODS[method])
@@ -164,8 +165,8 @@ def method_config(method: str, task: str, budget: Budget, seeds: int, env_steps:
     over.update({"env.task": task, "train.num_envs": envs, "train.chunk_length": chunk,
                  "train.num_seeds": seeds, "train.seed": seed,
                  "train.total_env_steps": env_steps, "train.eval_every": 1,
-                 "train.checkpoint_every": 0 if on else 10**9, "train.tensorboard": False,
-                 "train.progress": False, "train.run_dir": str(run_dir),
+                 "train.checkpoint_every": 10**9 if checkpoint and not on else 0,
+                 "train.tensorboard": False, "train.progress": False, "train.run_dir": str(run_dir),
                  "train.run_name": f"{task}-{method}"})
     if not over["train.hvat"]:
         over.pop("dynamics.chi", None)
@@ -184,7 +185,7 @@ def run_piece(task: str, method: str, args, budget: Budget, out: Path) -> Path:
         print(f"[compare] {task}/{method}: reusing {csv_path}")
         return csv_path
     cfg = method_config(method, task, budget, args.seeds, args.env_steps, args.seed,
-                        out / "train_runs")
+                        out / "train_runs", checkpoint=args.checkpoint)
     print(f"[compare] {task}/{method}: training {args.seeds} seeds x {args.env_steps} env steps")
     t0 = time.perf_counter()
     res = dexjax.train(cfg)
@@ -383,6 +384,8 @@ def main(argv=None) -> dict:
     p.add_argument("--reps", type=int, default=2000, help="bootstrap replicates")
     p.add_argument("--force", action="store_true", help="retrain pieces already on disk")
     p.add_argument("--force-oracle", action="store_true")
+    p.add_argument("--checkpoint", action="store_true",
+                   help="checkpoint the final state of off-policy pieces (for fig14 --run-dir)")
     p.add_argument("--aggregate-only", action="store_true", help="no training; tables + plots")
     args = p.parse_args(argv)
     args.argv = argv

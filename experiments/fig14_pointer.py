@@ -40,7 +40,7 @@ def _train_small(tiny: bool, out: Path) -> Path:
     from dexjax.config import Config
 
     over = {"env.task": "pointer", "train.agent": "sac", "train.hvat": True,
-            "train.tensorboard": False, "train.progress": False, "train.checkpoint_every": 1,
+            "train.tensorboard": False, "train.progress": False, "train.checkpoint_every": 0,
             "train.run_dir": str(out / "train_runs"), "train.run_name": "fig14-pointer"}
     if tiny:
         from experiments.compare import TINY
@@ -50,7 +50,22 @@ def _train_small(tiny: bool, out: Path) -> Path:
     else:
         over.update({"env.episode_length": 200, "train.total_env_steps": 50_000,
                      "train.eval_episode_length": 200, "train.chunk_length": 100})
-    return dexjax.train(Config().replace(**over).validate()).run_dir
+    res = dexjax.train(Config().replace(**over).validate())
+    return res
+
+
+def policy_from_result(res):
+    """``(cfg, env, act_fn, policy)`` of seed 0 of a ``TrainResult`` just trained."""
+    from dexjax import envs
+    from dexjax.config import Config
+    from dexjax.train import step as step_lib
+    from dexjax.train.state import unstack_seed
+
+    cfg = Config.from_json((res.run_dir / "config.json").read_text())
+    env = envs.make(cfg.env.task, cfg=cfg.env)
+    agent = step_lib.make_agent(cfg, env.observation_size, env.action_size)
+    return (cfg, env, lambda st, obs, k: agent.act(st, obs, k, True),
+            unstack_seed(res.state.seeds.agent, 0))
 
 
 def load_policy(run_dir: Path):
@@ -82,8 +97,13 @@ def run(args) -> dict:
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    run_dir = Path(args.run_dir) if args.run_dir else _train_small(args.tiny, out)
-    cfg, env, act_fn, policy = load_policy(run_dir)
+    if args.run_dir:
+        run_dir = Path(args.run_dir)
+        cfg, env, act_fn, policy = load_policy(run_dir)
+    else:  # the state in hand: no checkpoint round trip needed
+        res = _train_small(args.tiny, out)
+        run_dir = res.run_dir
+        cfg, env, act_fn, policy = policy_from_result(res)
     episode = ev.make_episode(env, args.steps, act_fn, with_trajectory=True)
     keys = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(args.seed), 14), args.targets)
     _, traj = jax.jit(jax.vmap(episode, in_axes=(None, 0, 0)))(policy, keys, keys)
