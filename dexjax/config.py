@@ -107,6 +107,10 @@ class PlannerConfig:
     """``"sequential"`` (paper) or ``"parallel"`` (K step sizes in one vmapped rollout)."""
     num_parallel_alphas: int = 8
     """Step sizes evaluated at once by the parallel line search."""
+    line_search_chunk: int = 8
+    """Step sizes the sequential search evaluates at once (one vmapped rollout), in order; the
+    first (largest) decreasing one wins, so the accepted step equals the one-at-a-time search's.
+    1 is the classical loop; 0 evaluates the whole grid at once (branch-free)."""
     regularization: str = "state"
     """``"state"`` (V'_xx + mu I, eqs. 11-12) or ``"control"`` (Q_uu + mu I)."""
     second_order: bool = False
@@ -335,6 +339,7 @@ class Config:
             raise ValueError(f"planner.alpha_min must be in (0, 1], got {p.alpha_min}")
         _choice("planner.line_search", p.line_search, ("sequential", "parallel"))
         _positive_int("planner.num_parallel_alphas", p.num_parallel_alphas)
+        _nonnegative("planner.line_search_chunk", p.line_search_chunk)
         _choice("planner.regularization", p.regularization, ("state", "control"))
         _nonnegative("planner.tolerance", p.tolerance)
 

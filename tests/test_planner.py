@@ -303,3 +303,42 @@ def test_fig10_tiny_runs(tmp_path):
         pytest.skip(out.stderr[-300:])
     assert out.returncode == 0, out.stderr[-2000:]
     assert (tmp_path / "fig10a_paths.png").exists() and (tmp_path / "fig10a_errors.csv").exists()
+
+
+@pytest.mark.parametrize("chunk", [0, 8])
+def test_chunked_sequential_search_equals_one_at_a_time(x64, chunk):
+    """The sequential search evaluates its α grid C at a time and takes the FIRST decreasing α:
+    that is the α the one-at-a-time loop (C = 1, the paper's α /= 1.1) accepts, so whole
+    solves agree (same iterations, μ, backward passes; trajectories to rounding)."""
+    kp, kx, ku, kg = jax.random.split(jax.random.PRNGKey(5), 4)
+    params = _mlp_params(kp)
+    X0 = jax.random.normal(kx, (8, N_NL))
+    U0 = jax.random.normal(ku, (8, 10, M_NL))
+    goals = 2.0 * jax.random.normal(kg, (8, N_NL))
+    ref_cfg = PlannerConfig(horizon=10, max_iterations=6, line_search_chunk=1)
+    cfg = dataclasses.replace(ref_cfg, line_search_chunk=chunk)
+    _, Ur, ir = _batch(ref_cfg, params, X0, U0, goals)
+    _, Uc, ic = _batch(cfg, params, X0, U0, goals)
+    np.testing.assert_allclose(Uc, Ur, atol=1e-8)
+    np.testing.assert_allclose(ic.cost_final, ir.cost_final, rtol=1e-10)
+    np.testing.assert_array_equal(ic.iterations, ir.iterations)
+    np.testing.assert_array_equal(ic.num_backward_passes, ir.num_backward_passes)
+    np.testing.assert_array_equal(ic.alpha, ir.alpha)
+    assert np.all(np.asarray(ic.num_rollouts) >= np.asarray(ir.num_rollouts))
+
+
+def test_unrolled_cholesky_matches_lapack(x64):
+    from dexjax.planner import lqr
+
+    rng = np.random.default_rng(0)
+    for m in (1, 2, 4, 6):
+        A0 = rng.normal(size=(m, m))
+        A = jnp.asarray(A0 @ A0.T + 0.1 * np.eye(m))
+        B = jnp.asarray(rng.normal(size=(m, 5)))
+        X, ok = lqr._spd_solve_small(A, B)
+        assert bool(ok)
+        np.testing.assert_allclose(X, np.linalg.solve(A, B), rtol=1e-9, atol=1e-10)
+        _, ok = lqr._spd_solve_small(A - 2.0 * float(jnp.linalg.eigvalsh(A).max()) * jnp.eye(m), B)
+        assert not bool(ok)
+        _, ok = lqr._spd_solve_small(A.at[0, 0].set(jnp.nan), B)
+        assert not bool(ok)

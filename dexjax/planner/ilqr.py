@@ -3,8 +3,16 @@
 Each outer iteration linearises the current trajectory once, then an inner loop runs the
 regularised backward pass and a line search until a trajectory with a strictly lower cost is
 found; a failed backward pass (``Q_uu`` not positive definite) or a line search that reaches
-its floor grows ``mu`` and reruns the backward pass. Every loop is a ``lax.while_loop`` whose
-carry is a named NamedTuple.
+its floor grows ``mu`` and reruns the backward pass on the same linearisation. Every loop is
+a ``lax.while_loop`` whose carry is a named NamedTuple.
+
+Batching (the caller vmaps the whole solve): a batched ``while_loop`` runs until its slowest
+problem stops, every body for every problem. Each inner loop's condition therefore carries
+the enclosing loop's "still active" flag, so a finished problem (or one whose backward pass
+failed) never keeps an inner loop running. A single flat loop (one trip = backward pass +
+search + relinearise-on-accept) was measured and reverted: linearisation is ~70% of a trip,
+and once problems desynchronise nearly every flat trip linearises the whole batch, while the
+nested form linearises once per outer iteration (``bench/bench_ilqr.py`` docstring).
 
 Regularisation schedule (Tassa, Erez & Todorov 2012, Sec. II-F) and Table 3's symbols:
 
@@ -65,8 +73,8 @@ class _Trial(NamedTuple):
     evals: jax.Array  # rollouts evaluated, int32
 
 
-class _SeqSearchCarry(NamedTuple):
-    index: jax.Array  # alpha = decay ** -index
+class _ChunkCarry(NamedTuple):
+    chunk: jax.Array  # alphas chunk*C .. chunk*C + C-1 of the grid evaluated next
     trial: _Trial
 
 
@@ -171,25 +179,54 @@ def _num_alphas(cfg: PlannerConfig) -> int:
     return int(math.floor(math.log(1.0 / cfg.alpha_min) / math.log(cfg.alpha_decay) + 1e-9)) + 1
 
 
-def _search_sequential(forward, cost_old, X, U, cfg: PlannerConfig, dtype) -> _Trial:
-    """α = 1, 1/1.1, ... until the cost strictly decreases or α would drop below its floor."""
+def _chunk_size(cfg: PlannerConfig) -> int:
     J = _num_alphas(cfg)
+    return J if cfg.line_search_chunk <= 0 else min(cfg.line_search_chunk, J)
 
-    def cond(c: _SeqSearchCarry):
-        return (~c.trial.found) & (c.index < J)
 
-    def body(c: _SeqSearchCarry):
-        alpha = jnp.asarray(cfg.alpha_decay, dtype) ** (-c.index.astype(dtype))
-        Xn, Un, cost = forward(alpha)
-        found = cost < cost_old
-        return _SeqSearchCarry(c.index + 1,
-                               _Trial(found, Xn, Un, cost, alpha, c.trial.evals + 1))
+def _search_sequential(forward, cost_old, X, U, cfg: PlannerConfig, dtype, active) -> _Trial:
+    """α = 1, 1/1.1, ... until the cost strictly decreases or α would drop below its floor.
 
-    init = _SeqSearchCarry(jnp.zeros((), jnp.int32), _no_trial(X, U, cost_old, dtype))
+    The grid is evaluated ``C = cfg.line_search_chunk`` step sizes at a time in one vmapped
+    rollout, in order, and the FIRST (largest) decreasing α of the first chunk that has one
+    is accepted. Rollouts of different α are independent, so this accepts exactly the α the
+    one-at-a-time search accepts (``C = 1`` is that search); a larger ``C`` only wastes the
+    rollouts after the accepted α in its chunk, and makes the step branch-free (``C >= J``:
+    no loop at all) with batched matmuls instead of matrix-vector products. ``active`` gates
+    the chunk loop: under vmap a problem whose backward pass failed would otherwise keep the
+    batched loop running through every chunk (its rollouts never decrease the cost).
+    """
+    J, C = _num_alphas(cfg), _chunk_size(cfg)
+    num_chunks = -(-J // C)
+    idx = jnp.arange(num_chunks * C)
+    alphas = jnp.asarray(cfg.alpha_decay, dtype) ** (-idx.astype(dtype))
+    valid = idx < J  # the padding of the last chunk never wins
+
+    def evaluate(chunk, evals):
+        a = lax.dynamic_slice_in_dim(alphas, chunk * C, C)
+        ok = lax.dynamic_slice_in_dim(valid, chunk * C, C)
+        Xs, Us, costs = jax.vmap(forward)(a)
+        dec = ok & (costs < cost_old)
+        first = jnp.argmax(dec)
+        found = active & dec[first]
+        return _Trial(found, jnp.where(found, Xs[first], X), jnp.where(found, Us[first], U),
+                      jnp.where(found, costs[first], cost_old), jnp.where(found, a[first], 0.0),
+                      evals + C)
+
+    if num_chunks == 1:
+        return evaluate(0, jnp.zeros((), jnp.int32))
+
+    def cond(c: _ChunkCarry):
+        return active & (~c.trial.found) & (c.chunk < num_chunks)
+
+    def body(c: _ChunkCarry):
+        return _ChunkCarry(c.chunk + 1, evaluate(c.chunk, c.trial.evals))
+
+    init = _ChunkCarry(jnp.zeros((), jnp.int32), _no_trial(X, U, cost_old, dtype))
     return lax.while_loop(cond, body, init).trial
 
 
-def _search_parallel(forward, cost_old, X, U, cfg: PlannerConfig, dtype) -> _Trial:
+def _search_parallel(forward, cost_old, X, U, cfg: PlannerConfig, dtype, active) -> _Trial:
     """K step sizes evenly spaced on the sequential search's log grid, in one vmapped rollout;
     the lowest strictly decreasing cost wins."""
     J = _num_alphas(cfg)
@@ -198,7 +235,7 @@ def _search_parallel(forward, cost_old, X, U, cfg: PlannerConfig, dtype) -> _Tri
     Xs, Us, costs = jax.vmap(forward)(alphas)
     costs = jnp.where(costs < cost_old, costs, jnp.inf)
     best = jnp.argmin(costs)
-    found = jnp.isfinite(costs[best])
+    found = active & jnp.isfinite(costs[best])
     return _Trial(found, jnp.where(found, Xs[best], X), jnp.where(found, Us[best], U),
                   jnp.where(found, costs[best], cost_old), jnp.where(found, alphas[best], 0.0),
                   jnp.asarray(cfg.num_parallel_alphas, jnp.int32))
@@ -251,20 +288,21 @@ def ilqr(dynamics_fn: DynamicsFn, cost_fn: CostFn, x0: jax.Array, U0: jax.Array,
     search = _search_parallel if cfg.line_search == "parallel" else _search_sequential
     tol = jnp.asarray(cfg.tolerance, dtype)
 
-    def inner(c: _OuterCarry, lin) -> _InnerCarry:
-        def forward_for(bp):
-            return functools.partial(_closed_loop, dynamics_fn, dyn_params, cost_fn,
-                                     cost_params, c.X, c.U, bp, dtype=dtype)
-
+    def inner(c: _OuterCarry, lin, active) -> _InnerCarry:
         def cond(s: _InnerCarry):
-            return (~s.trial.found) & (~s.small) & (s.mu <= cfg.mu_max)
+            # ``active``: under vmap a finished problem must not keep the batched loop going.
+            return active & (~s.trial.found) & (~s.small) & (s.mu <= cfg.mu_max)
 
         def body(s: _InnerCarry):
             bp = backward_pass(lin, s.mu, cfg.regularization)
             expected = -(bp.dv1 + bp.dv2)
             small = bp.ok & (expected <= tol * jnp.abs(c.cost))
-            trial = lax.cond(bp.ok & ~small,
-                             lambda: search(forward_for(bp), c.cost, c.X, c.U, cfg, dtype),
+            run = bp.ok & ~small
+            forward = functools.partial(_closed_loop, dynamics_fn, dyn_params, cost_fn,
+                                        cost_params, c.X, c.U, bp, dtype=dtype)
+            # Under vmap this cond becomes a select (both sides run) and ``run`` gates the
+            # search's own loop; unbatched it skips the search.
+            trial = lax.cond(run, lambda: search(forward, c.cost, c.X, c.U, cfg, dtype, run),
                              lambda: _no_trial(c.X, c.U, c.cost, dtype))
             mu_d, delta_d = _mu_decrease(s.mu, s.delta, cfg)
             mu_i, delta_i = _mu_increase(s.mu, s.delta, cfg)
@@ -284,7 +322,7 @@ def ilqr(dynamics_fn: DynamicsFn, cost_fn: CostFn, x0: jax.Array, U0: jax.Array,
     def outer_body(c: _OuterCarry):
         lin = linearize(dynamics_fn, cost_fn, dyn_params, cost_params, c.X, c.U,
                         second_order=cfg.second_order)
-        s = inner(c, lin)
+        s = inner(c, lin, outer_cond(c))
         acc = s.trial.found
         rel = (c.cost - s.trial.cost) / jnp.maximum(jnp.abs(c.cost), jnp.finfo(dtype).tiny)
         converged = s.small | (acc & (rel <= tol))
@@ -292,12 +330,13 @@ def ilqr(dynamics_fn: DynamicsFn, cost_fn: CostFn, x0: jax.Array, U0: jax.Array,
             X=jnp.where(acc, s.trial.X, c.X), U=jnp.where(acc, s.trial.U, c.U),
             cost=jnp.where(acc, s.trial.cost, c.cost), mu=s.mu, delta=s.delta,
             iteration=c.iteration + 1, alpha=jnp.where(acc, s.trial.alpha, c.alpha),
-            failures=s.failures, passes=s.passes, rollouts=s.rollouts, converged=converged, done=converged | ~(acc | s.small))
+            failures=s.failures, passes=s.passes, rollouts=s.rollouts, converged=converged,
+            done=converged | ~(acc | s.small))
 
+    zi = jnp.zeros((), jnp.int32)
     init = _OuterCarry(X=X0, U=U0, cost=cost0, mu=jnp.asarray(cfg.mu0, dtype),
-                       delta=jnp.asarray(cfg.delta_star, dtype), iteration=jnp.zeros((), jnp.int32),
-                       alpha=jnp.zeros((), dtype), failures=jnp.zeros((), jnp.int32),
-                       passes=jnp.zeros((), jnp.int32), rollouts=jnp.zeros((), jnp.int32),
+                       delta=jnp.asarray(cfg.delta_star, dtype), iteration=zi,
+                       alpha=jnp.zeros((), dtype), failures=zi, passes=zi, rollouts=zi,
                        converged=jnp.array(False), done=jnp.array(False))
     c = lax.while_loop(outer_cond, outer_body, init)
     info = ILQRInfo(iterations=c.iteration, alpha=c.alpha, mu=c.mu,

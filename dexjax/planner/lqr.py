@@ -84,52 +84,104 @@ def linearize(dynamics_fn: DynamicsFn, cost_fn: CostFn, dyn_params, cost_params,
     return lin
 
 
+_SMALL_M = 8  # controls up to this size use the unrolled Cholesky below
+
+
+def _spd_solve_small(A: jax.Array, B: jax.Array):
+    """Solves ``A X = B`` for a small symmetric ``A`` [m, m] by an unrolled Cholesky.
+
+    Every operation is elementwise on scalars (batched by the caller's vmap), so XLA fuses the
+    whole factor-and-solve into a few loops instead of calling LAPACK ``potrf`` / ``trsm`` once
+    per tiny matrix (measured: the LAPACK path dominated the batched backward pass on CPU).
+    Returns ``(X, ok)``: ``ok`` is False when a pivot is not strictly positive (or NaN), i.e.
+    ``A`` is not positive definite; the pivot is then replaced by 1 so ``X`` stays finite.
+    """
+    m = A.shape[0]
+    L = [[None] * m for _ in range(m)]
+    inv = [None] * m
+    ok = jnp.array(True)
+    for j in range(m):
+        d = A[j, j] - sum((L[j][k] ** 2 for k in range(j)), jnp.zeros((), A.dtype))
+        pos = d > 0
+        ok = ok & pos
+        inv[j] = lax.rsqrt(jnp.where(pos, d, jnp.ones_like(d)))
+        L[j][j] = 1.0 / inv[j]
+        for i in range(j + 1, m):
+            acc = A[i, j] - sum((L[i][k] * L[j][k] for k in range(j)), jnp.zeros((), A.dtype))
+            L[i][j] = acc * inv[j]
+    y = [None] * m
+    for i in range(m):  # L y = B
+        y[i] = (B[i] - sum((L[i][k] * y[k] for k in range(i)), jnp.zeros_like(B[i]))) * inv[i]
+    x = [None] * m
+    for i in reversed(range(m)):  # L^T x = y
+        x[i] = (y[i] - sum((L[k][i] * x[k] for k in range(i + 1, m)), jnp.zeros_like(B[i]))
+                ) * inv[i]
+    return jnp.stack(x), ok
+
+
+def _spd_solve(A: jax.Array, B: jax.Array):
+    """``(A^-1 B, ok)`` for symmetric ``A``; ``ok``: ``A`` is positive definite."""
+    if A.shape[0] <= _SMALL_M:
+        return _spd_solve_small(A, B)
+    chol = jnp.linalg.cholesky(A)
+    return cho_solve((chol, True), B), jnp.all(jnp.isfinite(chol))
+
+
 def backward_pass(lin: Linearization, mu: jax.Array, regularization: str = "state"
                   ) -> BackwardResult:
     """Regularised Riccati recursion from ``t = H-1`` down to 0 (eqs. 9-12).
 
     ``"state"`` regularisation adds ``mu I`` to ``V'_xx`` inside ``Q_uu`` and ``Q_ux``, as in
     eqs. 11-12 (Tassa et al. 2012, eq. 10); ``"control"`` adds ``mu I`` to ``Q_uu`` only
-    (Levenberg-Marquardt on the controls). ``Q_uu`` is factorised by Cholesky; a non-finite
-    factor (not positive definite) marks the pass as failed. The value update uses the
-    unregularised ``Q`` with the regularised gains (Tassa et al. 2012, eq. 11); at ``mu = 0``
-    it is exactly eqs. 9-10.
+    (Levenberg-Marquardt on the controls). ``Q_uu`` is factorised by Cholesky (unrolled for
+    ``m <= 8``); a non-positive pivot (not positive definite, or NaN) marks the pass as failed.
+    The value update uses the unregularised ``Q`` with the regularised gains (Tassa et al.
+    2012, eq. 11); at ``mu = 0`` it is exactly eqs. 9-10.
+
+    The Q blocks come from one product ``Z^T V' Z`` with ``Z = [f_x f_u]`` (two matmuls a step
+    instead of six); the regulariser ``mu Z^T Z`` is formed for all steps outside the scan.
     """
-    m = lin.lux.shape[-2]
-    eye_m = jnp.eye(m, dtype=lin.lx.dtype)
-    second = lin.fxx is not None
-    xs = dict(fx=lin.fx, fu=lin.fu, lx=lin.lx[:-1], lu=lin.lu, lxx=lin.lxx[:-1], luu=lin.luu,
-              lux=lin.lux)
-    if second:
-        xs.update(fxx=lin.fxx, fuu=lin.fuu, fux=lin.fux)
+    H, n, m = lin.fu.shape
+    dt = lin.lx.dtype
+    Z = jnp.concatenate([lin.fx, lin.fu], axis=-1)  # [H, n, n+m]
+    Lxu = jnp.concatenate([
+        jnp.concatenate([lin.lxx[:-1], jnp.swapaxes(lin.lux, -1, -2)], axis=-1),
+        jnp.concatenate([lin.lux, lin.luu], axis=-1)], axis=-2)  # [H, n+m, n+m]
+    lxu = jnp.concatenate([lin.lx[:-1], lin.lu], axis=-1)  # [H, n+m]
+    if regularization == "state":
+        # Rows u of mu Z^T Z: [mu fu^T fx, mu fu^T fu] = the change of [Q_ux, Q_uu].
+        reg = mu * jnp.einsum("hiu,hij->huj", lin.fu, Z)  # [H, m, n+m]
+    else:
+        reg = jnp.broadcast_to(mu * jnp.concatenate([jnp.zeros((m, n), dt), jnp.eye(m, dtype=dt)],
+                                                    axis=-1), (H, m, n + m))
+    xs = dict(Z=Z, Lxu=Lxu, lxu=lxu, reg=reg)
+    if lin.fxx is not None:
+        fxu = jnp.concatenate([
+            jnp.concatenate([lin.fxx, jnp.swapaxes(lin.fux, -1, -2)], axis=-1),
+            jnp.concatenate([lin.fux, lin.fuu], axis=-1)], axis=-2)  # [H, n, n+m, n+m]
+        xs["fxu"] = fxu
 
     def step(carry, s):
         vx, vxx, ok = carry
-        fx, fu = s["fx"], s["fu"]
-        qx = s["lx"] + fx.T @ vx
-        qu = s["lu"] + fu.T @ vx
-        qxx = s["lxx"] + fx.T @ vxx @ fx
-        quu = s["luu"] + fu.T @ vxx @ fu
-        qux = s["lux"] + fu.T @ vxx @ fx
-        if second:  # DDP: the dynamics curvature weighted by the costate V'_x
-            qxx = qxx + jnp.einsum("i,ijk->jk", vx, s["fxx"])
-            quu = quu + jnp.einsum("i,ijk->jk", vx, s["fuu"])
-            qux = qux + jnp.einsum("i,ijk->jk", vx, s["fux"])
-        if regularization == "state":
-            quu_r = quu + mu * fu.T @ fu
-            qux_r = qux + mu * fu.T @ fx
-        else:
-            quu_r = quu + mu * eye_m
-            qux_r = qux
-        quu_r = 0.5 * (quu_r + quu_r.T)
-        chol = jnp.linalg.cholesky(quu_r)
-        ok = ok & jnp.all(jnp.isfinite(chol))
-        kK = -cho_solve((chol, True), jnp.concatenate([qu[:, None], qux_r], axis=1))
+        Z = s["Z"]
+        q = s["lxu"] + Z.T @ vx
+        Q = s["Lxu"] + Z.T @ (vxx @ Z)
+        if "fxu" in s:  # DDP: the dynamics curvature weighted by the costate V'_x
+            Q = Q + jnp.einsum("i,ijk->jk", vx, s["fxu"])
+        Q = 0.5 * (Q + Q.T)
+        qx, qu = q[:n], q[n:]
+        qxx, qux, quu = Q[:n, :n], Q[n:, :n], Q[n:, n:]
+        R = Q[n:] + s["reg"]  # regularised [Q_ux, Q_uu]
+        quu_r = 0.5 * (R[:, n:] + R[:, n:].T)
+        sol, ok_t = _spd_solve(quu_r, jnp.concatenate([qu[:, None], R[:, :n]], axis=1))
+        kK = -sol
         k, K = kK[:, 0], kK[:, 1:]
-        vx = qx + K.T @ quu @ k + K.T @ qu + qux.T @ k
-        vxx = qxx + K.T @ quu @ K + K.T @ qux + qux.T @ K
+        # V_x = Q_x + K^T Q_uu k + K^T Q_u + Q_ux^T k;  V_xx = Q_xx + K^T Q_uu K + K^T Q_ux + Q_ux^T K
+        G = quu @ kK + jnp.concatenate([qu[:, None], qux], axis=1)  # [m, 1+n]
+        V = jnp.concatenate([qx[:, None], qxx], axis=1) + K.T @ G + qux.T @ kK
+        vx, vxx = V[:, 0], V[:, 1:]
         vxx = 0.5 * (vxx + vxx.T)
-        return (vx, vxx, ok), (k, K, k @ qu, 0.5 * k @ quu @ k)
+        return (vx, vxx, ok & ok_t), (k, K, k @ qu, 0.5 * k @ (quu @ k))
 
     init = (lin.lx[-1], lin.lxx[-1], jnp.array(True))
     (_, _, ok), (k, K, d1, d2) = lax.scan(step, init, xs, reverse=True)
