@@ -111,6 +111,9 @@ class PlannerConfig:
     """Step sizes the sequential search evaluates at once (one vmapped rollout), in order; the
     first (largest) decreasing one wins, so the accepted step equals the one-at-a-time search's.
     1 is the classical loop; 0 evaluates the whole grid at once (branch-free)."""
+    linearize_chunk: int = 5
+    """Time steps whose dynamics Jacobians are formed at once (0: the whole horizon); bounds
+    the JVP activations of a large vmapped batch so they stay in cache (bench_ilqr)."""
     regularization: str = "state"
     """``"state"`` (V'_xx + mu I, eqs. 11-12) or ``"control"`` (Q_uu + mu I)."""
     second_order: bool = False
@@ -340,6 +343,7 @@ class Config:
         _choice("planner.line_search", p.line_search, ("sequential", "parallel"))
         _positive_int("planner.num_parallel_alphas", p.num_parallel_alphas)
         _nonnegative("planner.line_search_chunk", p.line_search_chunk)
+        _nonnegative("planner.linearize_chunk", p.linearize_chunk)
         _choice("planner.regularization", p.regularization, ("state", "control"))
         _nonnegative("planner.tolerance", p.tolerance)
 
