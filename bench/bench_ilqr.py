@@ -15,12 +15,42 @@ FLOP count per problem (only useful work, from the solver's own counters in ``in
 Cost derivatives (O(H (n+m)^2)) are ignored. The machine's fp32 matmul rate is measured in the
 same run with a 2048^3 ``jnp.dot``.
 
-Measured (CPU, 2 shared cores, quick mode, B=16): the vmapped kernel is *slower* per problem
-than the one-at-a-time peer (sequential 5.3 s vs peer 0.33 s for 16; parallel 2.9 s; 3-10% of
-the 30 GFLOP/s matmul rate). An unbatched solve takes 20 ms, B=4 96 ms, B=16 1.0 s: under vmap
-every nested while_loop runs until the slowest problem finishes (outer iterations, μ retries,
-line-search trials), so the cost is max-over-batch, not mean. Open: flatten the inner loops
-into one while_loop with a per-problem phase so batched problems stay in lockstep.
+Measured before the batching work (CPU, 2 shared cores, quick mode, B=16): the vmapped
+kernel was *slower* per problem than the one-at-a-time peer (sequential 5.3 s vs peer 0.33 s
+for 16; parallel 2.9 s; 3-10% of the matmul rate).
+
+Batching work (old = commit d785990's kernel, new = this one; same process, interleaved, min
+of 3; the 2 cores are shared, so the matmul rate itself moved between 80 and 133 GFLOP/s
+across runs: compare within a line only). Prediction -> measurement -> decision:
+
+* Chunked sequential search (evaluate the alpha grid 8 at a time, take the FIRST decreasing
+  alpha == what alpha /= 1.1 accepts; test_chunked_sequential_search_equals_one_at_a_time)
+  plus an "active" flag in every inner loop condition (a problem whose backward pass failed
+  kept the batched line-search loop running through all 32 alphas). Predicted: sequential
+  close to parallel. Measured sequential: B1 15.2 -> 15.4 ms, B16 2044 -> 759 ms (2.7x),
+  B64 5748 -> 4572 ms. Kept.
+* Backward pass: Q blocks from one Z^T V Z with Z = [f_x f_u], mu Z^T Z outside the scan,
+  unrolled Cholesky for m <= 8 instead of LAPACK potrf/trsm per tiny matrix. Predicted 2x on
+  the pass. Measured (vmapped pass alone): B16 3.1 -> 1.9 ms, B64 11.6 -> 7.0 ms. Kept (the
+  pass is only ~10% of a solve: linearisation dominates).
+* ONE flat while_loop (trip = backward pass + search + relinearise on accept). Predicted: big
+  win (the issue's hypothesis). Measured: parallel B16 469 -> 499 ms, B64 1895 -> 2078 ms,
+  sequential B64 2496 -> 4452 ms, i.e. slower. Why: linearisation (29 MLP JVPs a step) is
+  ~70% of a trip; nested, the batch linearises once per outer iteration, flat, problems
+  desynchronise and nearly every trip (including mu-retry trips) linearises everyone.
+  Reverted to the nested form (with the active flags above).
+* Linearise the horizon 5 steps at a time (PlannerConfig.linearize_chunk, lax.map): the
+  all-at-once JVP activations [B*15*28, 256] overflow the caches at B64. Measured parallel:
+  B16 714 -> 700 ms (noise), B64 3628 -> 2769 ms. Kept, default 5.
+* Parallel search end to end (old -> new): B1 12.7 -> 13.6 ms, B16 737 -> 700 ms, B64
+  3416 -> 2769 ms (loaded machine). GFLOP/s here count the rollouts actually evaluated, so the
+  chunked sequential search's figure includes its wasted rollouts (~2.4x the one-at-a-time
+  count); time is the honest comparison.
+
+What bounds it now: under vmap the outer loop runs max over the batch of the iteration count
+(mean ~11, max 20), so ~half the linearisations are for finished problems; the per-problem
+time at B16 is still ~2.5x the unbatched one. Not tried yet: jacrev for n < n+m, skipping
+inner loops by fusing the mu retries into one vectorised backward pass over several mu.
 """
 
 from __future__ import annotations
