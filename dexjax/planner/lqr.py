@@ -185,7 +185,8 @@ def backward_pass(lin: Linearization, mu: jax.Array, regularization: str = "stat
         sol, ok_t = _spd_solve(quu_r, jnp.concatenate([qu[:, None], R[:, :n]], axis=1))
         kK = -sol
         k, K = kK[:, 0], kK[:, 1:]
-        # V_x = Q_x + K^T Q_uu k + K^T Q_u + Q_ux^T k;  V_xx = Q_xx + K^T Q_uu K + K^T Q_ux + Q_ux^T K
+        # V_x  = Q_x  + K^T Q_uu k + K^T Q_u  + Q_ux^T k
+        # V_xx = Q_xx + K^T Q_uu K + K^T Q_ux + Q_ux^T K
         G = quu @ kK + jnp.concatenate([qu[:, None], qux], axis=1)  # [m, 1+n]
         V = jnp.concatenate([qx[:, None], qxx], axis=1) + K.T @ G + qux.T @ kK
         vx, vxx = V[:, 0], V[:, 1:]
