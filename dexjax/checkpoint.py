@@ -185,8 +185,10 @@ class Checkpointer:
             json.dumps(meta, allow_nan=False)
         except (TypeError, ValueError) as e:
             raise TypeError(f"checkpoint extra must be finite plain JSON: {e}") from e
+        # Zero-size leaves (e.g. empty contact arrays of an mjx.Data) hold no data and orbax
+        # refuses them: they are recorded in the leaf list only and rebuilt from the target.
         flat = {f"{i:06d}": np.asarray(jax.random.key_data(x) if _is_key(x) else x)
-                for i, (_, x) in enumerate(leaves_with_path)}
+                for i, (_, x) in enumerate(leaves_with_path) if np.size(x) > 0}
         if step in self.all_steps():
             _log.warning("checkpoint step %d exists in %s: replacing it", step, self.directory)
             self._mgr.delete(step)
@@ -250,6 +252,8 @@ class Checkpointer:
         _check_structure(step, meta["leaves"], [_leaf_record(p, x) for p, x in leaves_with_path])
         abstract = {}
         for i, (_, x) in enumerate(leaves_with_path):
+            if np.size(x) == 0:
+                continue
             data = jax.random.key_data(x) if _is_key(x) else x
             sharding = getattr(data, "sharding", None)
             if not isinstance(sharding, jax.sharding.Sharding):
@@ -263,6 +267,9 @@ class Checkpointer:
             raise CheckpointCorruptError(step, self.step_dir(step) / "state", repr(e)) from e
         leaves = []
         for i, (_, x) in enumerate(leaves_with_path):
+            if np.size(x) == 0:
+                leaves.append(jnp.zeros(np.shape(x), x.dtype))
+                continue
             value = flat[f"{i:06d}"]
             if _is_key(x):
                 value = jax.random.wrap_key_data(value, impl=jax.random.key_impl(x))

@@ -121,7 +121,7 @@ def test_switch_smoke(tmp_path, hvat, chi):
     assert (res.run_dir / "metrics.jsonl").exists() and (res.run_dir / "config.json").exists()
 
 
-def test_resume_equals_uninterrupted(tmp_path):
+def test_resume_equals_uninterrupted_and_corrupt_fallback(tmp_path):
     # 2 chunks uninterrupted vs 1 chunk, stop, resume for the second: bit-identical on CPU.
     full = tiny(**{"train.run_dir": str(tmp_path), "train.run_name": "full"})
     res_full = dexjax.train(full)
@@ -134,25 +134,26 @@ def test_resume_equals_uninterrupted(tmp_path):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert [h["env_steps"] for h in res_resumed.history] == [32, 64]
     assert res_full.history[-1]["eval/return"] == res_resumed.history[-1]["eval/return"]
+    # A config that differs in more than the budget is refused on resume, naming the field.
+    with pytest.raises(ValueError, match="sac.learning_rate"):
+        dexjax.train(full.replace(**{"train.run_name": "half", "sac.learning_rate": 1e-3}),
+                     resume=str(tmp_path / "half"))
 
-
-def test_corrupt_checkpoint_falls_back(tmp_path):
-    cfg = tiny(**{"train.run_dir": str(tmp_path), "train.run_name": "c"})
-    res = dexjax.train(cfg)
-    ckpt_dir = res.run_dir / "checkpoints"
+    # Corruption: cut the newest checkpoint's largest file in half (a write interrupted
+    # mid-way); it is detected, naming the step, and the previous checkpoint is used.
+    ckpt_dir = res_full.run_dir / "checkpoints"
     steps = sorted(int(p.name) for p in ckpt_dir.iterdir() if p.name.isdigit())
     assert len(steps) >= 2
-    # Cut the newest checkpoint's largest file in half (a write interrupted mid-way).
     files = [f for f in (ckpt_dir / str(steps[-1])).rglob("*") if f.is_file()]
     victim = max(files, key=lambda f: f.stat().st_size)
     data = victim.read_bytes()
     victim.write_bytes(data[: len(data) // 2])
     from dexjax.checkpoint import Checkpointer
 
-    mgr = Checkpointer(ckpt_dir, max_to_keep=cfg.train.max_checkpoints)
-    with pytest.raises(Exception, match=str(steps[-1])):
-        mgr.restore(res.state, step=steps[-1])
-    _, _, extra = mgr.restore(res.state)
+    mgr = Checkpointer(ckpt_dir, max_to_keep=full.train.max_checkpoints)
+    with pytest.raises(Exception, match=f"step {steps[-1]}"):
+        mgr.restore(res_full.state, step=steps[-1])
+    _, _, extra = mgr.restore(res_full.state)
     assert int(extra["chunk"]) == steps[-2]
     shutil.rmtree(tmp_path, ignore_errors=True)
 
