@@ -155,7 +155,15 @@ def reference_ilqr(p, x0, U, goal, cfg: PlannerConfig):
 
 
 def run(quick: bool) -> list[dict]:
-    batch = 16 if quick else 256
+    on_gpu = jax.default_backend() == "gpu"
+    batches = [16] if quick else ([256, 4096] if on_gpu else [256])
+    rows = []
+    for batch in batches:
+        rows += _run_batch(batch, quick)
+    return rows
+
+
+def _run_batch(batch: int, quick: bool) -> list[dict]:
     kp, kx, kg = jax.random.split(jax.random.PRNGKey(0), 3)
     p = _params(kp)
     X0 = jax.random.normal(kx, (batch, N))
@@ -189,7 +197,8 @@ def run(quick: bool) -> list[dict]:
                         ours_mean_cost_first=float(jnp.mean(info.cost_final[:n_ref])),
                         mean_iterations=float(jnp.mean(info.iterations)),
                         mean_rollouts=float(jnp.mean(info.num_rollouts)),
-                        gflops=gflops, matmul_gflops=peak, fraction_of_matmul=gflops / peak))
+                        gflops=gflops, matmul_gflops=peak, fraction_of_matmul=gflops / peak,
+                        batch=batch))
     return rows
 
 

@@ -90,7 +90,8 @@ def test_init_update_predict_shapes_finite(data):
     assert dyn.uncertainty(p, s, a).shape == ()
     c = dyn.confidence(p, s, a)
     assert c.shape == () and 0.0 <= float(c) <= 1.0
-    S = jnp.zeros((3, 6, N)); A = jnp.zeros((3, 5, M))
+    S = jnp.zeros((3, 6, N))
+    A = jnp.zeros((3, 5, M))
     assert dyn.short_span_errors(p, S, A).shape == (3,)
     assert dyn.long_span_errors(p, S, A).shape == (3,)
 

@@ -131,7 +131,7 @@ def _batch(cfg, params, X0, U0, goals):
 def test_line_search_never_increases_cost(x64, line_search):
     cfg = PlannerConfig(horizon=10, line_search=line_search)
     key = jax.random.PRNGKey(0)
-    for trial in range(3):
+    for _ in range(3):
         kp, kx, ku, kg, key = jax.random.split(key, 5)
         params = _mlp_params(kp)
         X0 = jax.random.normal(kx, (16, N_NL))

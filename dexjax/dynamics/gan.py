@@ -37,8 +37,14 @@ import optax
 from flax import struct
 
 from dexjax.config import DynamicsConfig
-from dexjax.dynamics.model import (DynamicsParams, Normalizer, member_delta_norm,
-                                   normalise_input, normalise_state, uncertainty)
+from dexjax.dynamics.model import (
+    DynamicsParams,
+    Normalizer,
+    member_delta_norm,
+    normalise_input,
+    normalise_state,
+    uncertainty,
+)
 from dexjax.nets import PolarNet
 
 Array = jax.Array
@@ -125,7 +131,10 @@ def generator_objective(logit_fake: Array, dn_pred: Array, dn_true: Array, chi: 
 
 
 def discriminator_objective(logit_real: Array, logit_fake: Array) -> Array:
-    """BCE (DESIGN.md note 2): ``-mean[log D(real) + log(1 - D(fake))]``; ``[B]``, ``[B]`` -> ``[]``."""
+    """BCE (DESIGN.md note 2): ``-mean[log D(real) + log(1 - D(fake))]``.
+
+    Shapes: ``[B]``, ``[B]`` -> ``[]``.
+    """
     return -jnp.mean(jax.nn.log_sigmoid(logit_real) + jax.nn.log_sigmoid(-logit_fake))
 
 

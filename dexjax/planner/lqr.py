@@ -18,7 +18,9 @@ CostFn = Callable[[Any, jax.Array, jax.Array, jax.Array], jax.Array]
 
 
 class Linearization(NamedTuple):
-    """Derivatives of dynamics and cost along a trajectory (``H`` steps, state ``n``, control ``m``).
+    """Derivatives of dynamics and cost along a trajectory.
+
+    Sizes: ``H`` steps, state ``n``, control ``m``.
 
     ``fxx, fuu, fux`` are ``None`` unless second-order (DDP) terms were requested.
     """
@@ -75,13 +77,13 @@ def linearize(dynamics_fn: DynamicsFn, cost_fn: CostFn, dyn_params, cost_params,
     else:
         fx, fu = jax.vmap(jac)(X[:-1], U)
 
-    def l(xu, t):
+    def stage_cost(xu, t):
         return cost_fn(cost_params, xu[:n], xu[n:], t)
 
     XU = jnp.concatenate([X, jnp.concatenate([U, jnp.zeros((1, m), U.dtype)])], axis=-1)
     ts = jnp.arange(H + 1)
-    g = jax.vmap(jax.grad(l))(XU, ts)
-    h = jax.vmap(jax.hessian(l))(XU, ts)
+    g = jax.vmap(jax.grad(stage_cost))(XU, ts)
+    h = jax.vmap(jax.hessian(stage_cost))(XU, ts)
     lin = Linearization(fx=fx, fu=fu, lx=g[:, :n], lu=g[:-1, n:], lxx=h[:, :n, :n],
                         luu=h[:-1, n:, n:], lux=h[:-1, n:, :n])
     if second_order:
