@@ -54,9 +54,9 @@ def _peer(env, control_steps: int) -> float:
 
 
 def run(quick: bool) -> list[dict]:
-    import dexjax.envs as E
-
     import jax
+
+    import dexjax.envs as E
 
     on_gpu = jax.default_backend() == "gpu"
     sizes = [1, 256] if quick else ([1, 256, 4096, 16384] if on_gpu else [1, 256, 4096])
