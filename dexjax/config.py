@@ -280,6 +280,31 @@ class TrainConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class ParallelConfig:
+    """Data-parallel training over a device mesh and several processes (``dexjax.train.sharding``).
+
+    May differ between a run and its resume: a checkpoint restores onto any mesh.
+    """
+
+    num_devices: int = 0
+    """Devices of the 1-D data mesh; 0 uses every device of every process (``jax.devices()``).
+    ``train.num_envs`` must be divisible by it."""
+    data_axis: str = "data"
+    """Name of the mesh axis that env states, replay rows and planning batches are split on."""
+    distributed: bool = False
+    """Call ``jax.distributed.initialize`` before anything touches a device (multi-host runs,
+    one process per host)."""
+    coordinator_address: str = ""
+    """``host:port`` of process 0's coordinator; empty reads ``JAX_COORDINATOR_ADDRESS`` or lets
+    JAX auto-detect (SLURM, Open MPI, cloud TPU)."""
+    num_processes: int = 0
+    """Processes in the run; 0 reads ``JAX_NUM_PROCESSES`` or lets JAX auto-detect."""
+    process_id: int = -1
+    """This process's index in ``[0, num_processes)``; -1 reads ``JAX_PROCESS_ID`` or lets JAX
+    auto-detect."""
+
+
+@dataclasses.dataclass(frozen=True)
 class Config:
     """The whole configuration: one frozen tree, validated once before compiling."""
 
@@ -291,6 +316,7 @@ class Config:
     ppo: PPOConfig = PPOConfig()
     replay: ReplayConfig = ReplayConfig()
     train: TrainConfig = TrainConfig()
+    parallel: ParallelConfig = ParallelConfig()
 
     # ------------------------------------------------------------------ validation
     def validate(self) -> "Config":
@@ -390,6 +416,7 @@ class Config:
         if t.total_env_steps < t.num_envs:
             raise ValueError(f"train.total_env_steps ({t.total_env_steps}) must be >= "
                              f"train.num_envs ({t.num_envs})")
+        _validate_parallel(self.parallel, t)
         return self
 
     # ------------------------------------------------------------------ serialisation
@@ -453,6 +480,24 @@ def _validate_baselines(dd: "DDPGConfig", pp: "PPOConfig") -> None:
     for name in ("num_epochs", "num_minibatches", "rollout_length"):
         _positive_int(f"ppo.{name}", getattr(pp, name))
     _positive("ppo.max_grad_norm", pp.max_grad_norm)
+
+
+def _validate_parallel(pl: "ParallelConfig", t: "TrainConfig") -> None:
+    """Validation of the ``parallel`` section (device-count checks that need the devices run
+    again in ``dexjax.train.sharding.make_mesh``)."""
+    _nonnegative("parallel.num_devices", pl.num_devices)
+    if pl.num_devices > 0 and t.num_envs % pl.num_devices:
+        raise ValueError(f"train.num_envs ({t.num_envs}) must be divisible by "
+                         f"parallel.num_devices ({pl.num_devices})")
+    if not pl.data_axis or not pl.data_axis.isidentifier():
+        raise ValueError(f"parallel.data_axis must be a non-empty identifier, got {pl.data_axis!r}")
+    _nonnegative("parallel.num_processes", pl.num_processes)
+    if pl.process_id < -1:
+        raise ValueError(f"parallel.process_id must be >= -1 (-1 = from the environment), "
+                         f"got {pl.process_id}")
+    if pl.num_processes > 0 and pl.process_id >= pl.num_processes:
+        raise ValueError(f"parallel.process_id ({pl.process_id}) must be < "
+                         f"parallel.num_processes ({pl.num_processes})")
 
 
 def _from_dict(cls, d: dict[str, Any], prefix: str):
