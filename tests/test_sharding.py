@@ -50,7 +50,49 @@ def test_sharded_equals_single_device(tmp_path):
     assert res["ndev"] == NDEV
 
 
+@pytest.mark.slow
+def test_train_loop_on_4_devices_matches_1(tmp_path):
+    """``dexjax.train`` end to end (mesh from the config, sharded init, checkpoints, process-0
+    logging) on 4 virtual devices against the same run in this 1-device process."""
+    sys.path.insert(0, str(HERE))
+    import numpy as np
+    from test_train import tiny
+
+    import dexjax
+
+    over = {"train.run_dir": str(tmp_path), "train.run_name": "one"}
+    res = dexjax.train(tiny(**over))
+    env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={NDEV}",
+               JAX_PLATFORMS="cpu", DEXJAX_TEST_TMP=str(tmp_path))
+    proc = subprocess.run([sys.executable, str(Path(__file__)), "train"], env=env,
+                          cwd=HERE.parent, capture_output=True, text=True, timeout=1800)
+    assert proc.returncode == 0, (proc.stdout + proc.stderr)[-6000:]
+    four = [json.loads(ln) for ln in (tmp_path / "four" / "metrics.jsonl").read_text().splitlines()]
+    assert len(four) == len(res.history)
+    for h1, h4 in zip(res.history, four):
+        for k, v in h1.items():
+            if k.startswith(("agent/", "env/", "eval/return", "dynamics/")):
+                np.testing.assert_allclose(h4[k], v, rtol=2e-3, atol=2e-4, err_msg=k)
+
+
 # ---------------------------------------------------------------------------- the child
+def _main_train() -> None:
+    sys.path.insert(0, str(HERE))
+    from test_train import tiny
+
+    import dexjax
+
+    tmp = os.environ["DEXJAX_TEST_TMP"]
+    res = dexjax.train(tiny(**{"train.run_dir": tmp, "train.run_name": "four"}))
+    assert all(len(x.sharding.device_set) == NDEV for x in jax_leaves(res.state))
+
+
+def jax_leaves(tree):
+    import jax
+
+    return [x for x in jax.tree.leaves(tree) if x.size]
+
+
 def _main() -> None:
     import jax
     import numpy as np
@@ -82,6 +124,18 @@ def _main() -> None:
     except ValueError as e:
         assert "divisible" in str(e), e
 
+    # constrain_batch: a no-op outside constrain_step, splits the batch axis inside it.
+    mesh = sharding.make_mesh(cfg)
+    x = np.ones((2, 8, 3), np.float32)
+    assert sharding.constrain_batch(x) is x
+
+    def toy_step(v):
+        return v, {"y": jax.vmap(lambda r: sharding.constrain_batch(r) * 2.0)(v)}
+
+    rep = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+    hlo = jax.jit(sharding.constrain_step(toy_step, rep, mesh)).lower(x).as_text()
+    assert '{"data"}' in hlo, hlo
+
     # 1-device reference: the plain trainer path.
     s1 = jax.jit(init)(key)
     s1_init = host(s1)
@@ -92,7 +146,6 @@ def _main() -> None:
     s1_host = host(s1)
 
     # 4 devices: same train_step, state placed by the rule, step pinned to it.
-    mesh = sharding.make_mesh(cfg)
     assert mesh.size == NDEV
     shardings = sharding.state_shardings(jax.eval_shape(init, key), mesh)
     s4 = sharding.init_sharded(init, key, shardings)
@@ -166,4 +219,4 @@ def _main() -> None:
 
 
 if __name__ == "__main__":
-    _main()
+    _main_train() if sys.argv[1:] == ["train"] else _main()

@@ -28,6 +28,7 @@ from dexjax import envs
 from dexjax.config import Config
 from dexjax.envs.wrappers import AutoReset
 from dexjax.train import evaluate as ev
+from dexjax.train import sharding
 from dexjax.train import step as step_lib
 from dexjax.train.state import TrainState, unstack_seed
 
@@ -73,7 +74,8 @@ def reduce_chunk(metrics: dict[str, jax.Array]) -> dict[str, float]:
     out: dict[str, float] = {}
     done = m.pop("env/episodes_done").sum()
     ret_sum = m.pop("env/episode_return_sum").sum()
-    out["train/episode_return"] = float(ret_sum / done) if done > 0 else float("nan")
+    if done > 0:  # absent (not NaN) in chunks where no episode finished
+        out["train/episode_return"] = float(ret_sum / done)
     out["train/episodes"] = float(done)
     rounds = m.get("hvat/rounds")
     for k, v in m.items():
@@ -117,6 +119,11 @@ def train(cfg: Config, resume: str | None = None) -> TrainResult:
     from dexjax.checkpoint import Checkpointer
     from dexjax.logging import RunLogger, plot_learning_curve, read_jsonl
 
+    # --- parallel (issue 9): processes join before anything touches a device.
+    sharding.maybe_initialize_distributed(cfg.parallel)
+    main = sharding.is_main_process()
+    # --- end parallel
+
     run_dir = _make_run_dir(cfg, resume)
     if resume is not None:
         stored = Config.from_json((run_dir / "config.json").read_text())
@@ -125,12 +132,14 @@ def train(cfg: Config, resume: str | None = None) -> TrainResult:
         same = stored.replace(**{"train.total_env_steps": cfg.train.total_env_steps,
                                  "train.run_name": cfg.train.run_name,
                                  "train.run_dir": cfg.train.run_dir})
+        same = dataclasses.replace(same, parallel=cfg.parallel)  # a resume may reshard
         if same != cfg:
             diff = [f"{sec}.{k}" for sec, fields in cfg.to_dict().items()
                     for k, v in fields.items() if same.to_dict()[sec][k] != v]
             raise ValueError(f"resume={resume!r}: config differs from the stored one in "
                              f"{diff}; only train.total_env_steps may change on resume")
-    (run_dir / "config.json").write_text(cfg.to_json())
+    if main:
+        (run_dir / "config.json").write_text(cfg.to_json())
 
     t = cfg.train
     env = AutoReset(envs.make(cfg.env.task, cfg=cfg.env))
@@ -140,7 +149,13 @@ def train(cfg: Config, resume: str | None = None) -> TrainResult:
     evaluate, evaluate_random = ev.make_evaluator(eval_env, agent, t.eval_episodes,
                                                   t.eval_episode_length, t.seed)
 
-    state = jax.jit(init)(jax.random.PRNGKey(t.seed))
+    # --- parallel (issue 9): the state placed on the data mesh (env, replay rows split;
+    # the rest replicated), the same train_step pinned to that placement (sharding.py).
+    mesh = sharding.make_mesh(cfg)
+    shardings = sharding.state_shardings(jax.eval_shape(init, jax.random.PRNGKey(t.seed)), mesh)
+    state = sharding.init_sharded(init, jax.random.PRNGKey(t.seed), shardings)
+    train_step = sharding.constrain_step(train_step, shardings, mesh)
+    # --- end parallel
     steps_per_chunk = t.chunk_length * t.num_envs
     num_chunks = -(-t.total_env_steps // steps_per_chunk)
     ckpt = Checkpointer(run_dir / "checkpoints", max_to_keep=t.max_checkpoints)
@@ -148,6 +163,7 @@ def train(cfg: Config, resume: str | None = None) -> TrainResult:
     start_chunk = 0
     if resume is not None and ckpt.latest_step() is not None:
         state, _, extra = ckpt.restore(state)
+        state = sharding.place(state, shardings)  # parallel: onto this run's mesh
         start_chunk = int(extra["chunk"])
         history = [h for h in read_jsonl(run_dir / "metrics.jsonl")
                    if h.get("chunk", 0) < start_chunk]
@@ -155,7 +171,8 @@ def train(cfg: Config, resume: str | None = None) -> TrainResult:
     random_return = float(jnp.mean(evaluate_random()["return"]))
     logger = RunLogger(run_dir, tensorboard=t.tensorboard,
                        progress_total=num_chunks * steps_per_chunk if t.progress else None,
-                       resume_step=start_chunk * steps_per_chunk if resume else None)
+                       resume_step=start_chunk * steps_per_chunk if resume else None
+                       ) if main else _NullLogger()  # parallel: process 0 logs
     try:
         for chunk in range(start_chunk, num_chunks):
             t0 = time.perf_counter()
@@ -171,23 +188,38 @@ def train(cfg: Config, resume: str | None = None) -> TrainResult:
             last = chunk == num_chunks - 1
             if (chunk + 1) % t.eval_every == 0 or last:
                 row.update(ev.summarize(evaluate(state.seeds.agent)))
-            if t.video_every and ((chunk + 1) % t.video_every == 0 or last):
+            if main and t.video_every and ((chunk + 1) % t.video_every == 0 or last):
                 _write_video(cfg, eval_env, agent, state, run_dir / "videos" / f"{env_steps}.gif")
             history.append(row)
             logger.log(env_steps, row)
             logger.progress(env_steps, {"return": row.get("eval/return",
-                                                          row["train/episode_return"])})
+                                                          row.get("train/episode_return"))})
+            # Every process calls save (orbax's multi-process protocol).
             if t.checkpoint_every and ((chunk + 1) % t.checkpoint_every == 0 or last):
                 ckpt.save(chunk + 1, state, cfg.to_json(), {"chunk": chunk + 1})
     finally:
         logger.close()
-    if history:
+    if main and history:
         keys = [k for k in ("eval/return", "train/episode_return", "eval/random_return")
                 if k in history[-1]]
         plot_learning_curve(history, "env_steps", keys, run_dir / "learning_curve.png")
-    (run_dir / "summary.json").write_text(json.dumps(history[-1] if history else {}, indent=2))
+    if main:
+        (run_dir / "summary.json").write_text(json.dumps(history[-1] if history else {}, indent=2))
     return TrainResult(state=state, history=history, run_dir=run_dir,
                        random_return=random_return)
+
+
+class _NullLogger:
+    """The logger of processes other than 0 (parallel runs): writes nothing."""
+
+    def log(self, *a, **k) -> None:
+        pass
+
+    def progress(self, *a, **k) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
 
 
 def _write_video(cfg: Config, env, agent, state: TrainState, path: Path) -> None:

@@ -55,6 +55,7 @@ Launch lines::
 
 from __future__ import annotations
 
+import contextvars
 import os
 from typing import Any, Callable
 
@@ -65,6 +66,8 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from dexjax.config import Config, ParallelConfig
 
 _initialized = False
+_TRACE_MESH: contextvars.ContextVar[Mesh | None] = contextvars.ContextVar(
+    "dexjax_trace_mesh", default=None)
 
 
 # ---------------------------------------------------------------------- processes
@@ -170,6 +173,7 @@ def place(state: Any, shardings: Any) -> Any:
 def constrain_step(train_step: Callable, shardings: Any, mesh: Mesh) -> Callable:
     """``train_step`` with its state pinned to ``shardings`` and its metrics replicated.
 
+    While it traces ``train_step``, ``constrain_batch`` inside it splits along this mesh.
     Build it once per run: ``run_chunk`` takes the step as a static argument, so a fresh
     wrapper would retrace.
     """
@@ -177,7 +181,11 @@ def constrain_step(train_step: Callable, shardings: Any, mesh: Mesh) -> Callable
 
     def step(state):
         state = jax.lax.with_sharding_constraint(state, shardings)
-        state, metrics = train_step(state)
+        token = _TRACE_MESH.set(mesh)
+        try:
+            state, metrics = train_step(state)
+        finally:
+            _TRACE_MESH.reset(token)
         state = jax.lax.with_sharding_constraint(state, shardings)
         return state, jax.lax.with_sharding_constraint(metrics, jax.tree.map(lambda _: rep,
                                                                              metrics))
@@ -185,19 +193,20 @@ def constrain_step(train_step: Callable, shardings: Any, mesh: Mesh) -> Callable
     return step
 
 
-def constrain_batch(x: Any, axis: str = "data") -> Any:
-    """Splits the leading (batch) axis of every leaf of ``x`` along ``axis`` of the mesh in
-    context (``jax.sharding.use_mesh``); identity without one or when the batch does not
-    divide. For planning batches inside ``train_step`` (not vmapped over seeds)."""
-    mesh = jax.sharding.get_abstract_mesh()
-    if mesh.empty or axis not in mesh.axis_names:
+def constrain_batch(x: Any) -> Any:
+    """Splits the leading (batch) axis of every leaf of ``x`` along the data axis of the mesh
+    that ``constrain_step`` is tracing with; identity outside it or where the batch does not
+    divide. Meant for per-seed planning batches inside ``train_step`` (works under the seed
+    ``vmap``: the seed axis stays unsplit)."""
+    mesh = _TRACE_MESH.get()
+    if mesh is None:
         return x
-    n = mesh.shape[axis]
+    n, sh = mesh.size, NamedSharding(mesh, P(mesh.axis_names[0]))
 
     def one(leaf):
         if np.ndim(leaf) == 0 or np.shape(leaf)[0] % n:
             return leaf
-        return jax.lax.with_sharding_constraint(leaf, P(axis))
+        return jax.lax.with_sharding_constraint(leaf, sh)
 
     return jax.tree.map(one, x)
 
