@@ -241,9 +241,10 @@ class TrainConfig:
     """Independent seeds trained at once, vmapped in one jit."""
     num_envs: int = 16
     """Vectorised MJX environments stepped per train step."""
-    total_env_steps: int = 100_000
-    """Budget of environment steps (summed over envs)."""
-    warmup_steps: int = 5_000
+    total_env_steps: int = 32_000
+    """Budget of environment steps per seed (summed over envs). The default is CPU-sized: the
+    reach task learns within it (README); GPU studies use 10^5-10^6."""
+    warmup_steps: int = 2_000
     """Environment steps with uniform random actions and no updates."""
     sac_updates_per_step: int = 4
     """K: gradient steps per train step (one train step = num_envs env steps)."""
@@ -251,10 +252,10 @@ class TrainConfig:
     """M: train steps between dynamics-model rounds."""
     model_updates_per_round: int = 20
     """Gradient steps of the ensemble per round."""
-    plan_every: int = 50
+    plan_every: int = 100
     """P: train steps between HVAT generation rounds."""
-    plan_batch: int = 64
-    """Start states planned in parallel per HVAT round."""
+    plan_batch: int = 16
+    """Start states planned in parallel per HVAT round (CPU-sized default; 1024+ on a GPU)."""
     chunk_length: int = 100
     """Train steps fused in one jitted ``lax.scan``; host work happens between chunks."""
     eval_every: int = 1
