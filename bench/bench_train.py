@@ -53,7 +53,7 @@ def run(quick: bool) -> list[dict]:
     if quick:
         sizes, chunk = [8], 20
     else:
-        sizes, chunk = ([1024, 4096], 100) if on_gpu else ([16, 64], 50)
+        sizes, chunk = ([2048], 100) if on_gpu else ([16], 50)
     rows = []
     for task in ("reach", "pointer") if not quick else ("reach",):
         for n in sizes:
