@@ -21,6 +21,9 @@ from dexjax.config import Config
 
 HERE = Path(__file__).resolve().parent
 NDEV = 4
+# Sizes this test relies on (divisible by NDEV), pinned over test_train.tiny's defaults.
+PINNED = {"train.num_envs": 4, "replay.capacity": 512, "replay.hvat_capacity": 256,
+          "train.plan_batch": 4}
 
 
 def test_config_validation():
@@ -61,7 +64,7 @@ def test_train_loop_on_4_devices_matches_1(tmp_path):
     import dexjax
 
     over = {"train.run_dir": str(tmp_path), "train.run_name": "one"}
-    res = dexjax.train(tiny(**over))
+    res = dexjax.train(tiny(**PINNED, **over))
     env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={NDEV}",
                JAX_PLATFORMS="cpu", DEXJAX_TEST_TMP=str(tmp_path))
     proc = subprocess.run([sys.executable, str(Path(__file__)), "train"], env=env,
@@ -83,7 +86,7 @@ def _main_train() -> None:
     import dexjax
 
     tmp = os.environ["DEXJAX_TEST_TMP"]
-    res = dexjax.train(tiny(**{"train.run_dir": tmp, "train.run_name": "four"}))
+    res = dexjax.train(tiny(**PINNED, **{"train.run_dir": tmp, "train.run_name": "four"}))
     assert all(len(x.sharding.device_set) == NDEV for x in jax_leaves(res.state))
 
 
@@ -110,7 +113,7 @@ def _main() -> None:
 
     assert jax.device_count() == NDEV, jax.devices()
     tmp = Path(os.environ["DEXJAX_TEST_TMP"])
-    cfg = tiny()
+    cfg = tiny(**PINNED)
     env = AutoReset(dexjax.envs.make(cfg.env.task, cfg=cfg.env))
     init, train_step = step_lib.make(cfg, env)
     key = jax.random.PRNGKey(0)
@@ -119,7 +122,7 @@ def _main() -> None:
 
     # Divisibility is checked with a clear error.
     try:
-        sharding.make_mesh(tiny(**{"train.num_envs": 6}))
+        sharding.make_mesh(tiny(**{**PINNED, "train.num_envs": 6}))
         raise AssertionError("num_envs=6 on 4 devices was accepted")
     except ValueError as e:
         assert "divisible" in str(e), e
