@@ -109,15 +109,29 @@ def test_bad_config_raises_before_compiling(monkeypatch):
         dexjax.train(Config().replace(**{"replay.hvat_fraction": 2.0}))
 
 
-@pytest.mark.parametrize("hvat, chi", [(False, 0.4), (True, 0.0)])
-def test_switch_smoke(tmp_path, hvat, chi):
+@pytest.mark.parametrize("hvat, chi, seeds", [(False, 0.4, 2), (True, 0.0, 1)])
+def test_switch_smoke(tmp_path, hvat, chi, seeds):
+    # HVAT off (plain SAC, here with 2 seeds vmapped in one jit and a video) and GAN off.
     cfg = tiny(**{"train.hvat": hvat, "dynamics.chi": chi, "train.run_dir": str(tmp_path),
-                  "train.checkpoint_every": 0, "train.total_env_steps": 32})
+                  "train.checkpoint_every": 0, "train.total_env_steps": 32,
+                  "train.num_seeds": seeds, "train.video_every": 1 if seeds > 1 else 0,
+                  "sac.confidence_weighting": hvat})
     res = dexjax.train(cfg)
     last = res.history[-1]
     assert np.isfinite(last["eval/return"])
     assert all(np.isfinite(v) for k, v in last.items() if k.startswith("agent/"))
     assert (res.run_dir / "metrics.jsonl").exists() and (res.run_dir / "config.json").exists()
+    assert (res.run_dir / "learning_curve.png").exists()
+    assert res.state.seeds.episode_return.shape == (seeds, cfg.train.num_envs)
+    if seeds > 1:
+        # Independent seeds: different per-seed parameters and evaluation returns.
+        w = jax.tree.leaves(res.state.seeds.agent)[0]
+        assert not np.array_equal(np.asarray(w[0]), np.asarray(w[1]))
+        assert last["eval/return/seed0"] != last["eval/return/seed1"]
+        videos = list((res.run_dir / "videos").glob("*.gif"))
+        if not videos:
+            pytest.skip("no headless GL backend on this machine: video not written")
+        assert videos[0].stat().st_size > 0
 
 
 def test_resume_equals_uninterrupted_and_corrupt_fallback(tmp_path):

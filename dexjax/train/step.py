@@ -30,6 +30,7 @@ import jax.numpy as jnp
 from dexjax import dynamics as dyn
 from dexjax import planner, replay
 from dexjax.config import Config
+from dexjax.train import sharding
 from dexjax.train.state import SeedState, TrainState, example_transition, hvat_capacity
 from dexjax.types import Transition
 
@@ -179,6 +180,8 @@ def make(cfg: Config, env) -> tuple[Callable, Callable]:
         B = t.plan_batch
         start = replay.sample(ss.real, k_start, B)
         goals = jax.vmap(env.sample_goal)(jax.random.split(k_goal, B))
+        # On a device mesh the planning batch is split along the data axis (identity else).
+        start, goals = sharding.constrain_batch((start, goals))
         params = ss.dynamics.params
         pol_params = agent.policy_params(ss.agent)
 
