@@ -59,7 +59,9 @@ def run(quick: bool) -> list[dict]:
     import dexjax.envs as E
 
     on_gpu = jax.default_backend() == "gpu"
-    sizes = [1, 256] if quick else ([1, 256, 4096, 16384] if on_gpu else [1, 256, 4096])
+    # CPU stops at 1024: at 4096 envs the XLA CPU run of this rollout hung (0% CPU in
+    # block_until_ready, jax 0.10.2, 2 cores); not investigated further.
+    sizes = [1, 256] if quick else ([1, 256, 4096, 16384] if on_gpu else [1, 256, 1024])
     rows = []
     for task in E.TASKS:
         env = E.make(task)
