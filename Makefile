@@ -16,6 +16,12 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q -e ".[dev]"
 	@touch $(STAMP)
 
+# `make bench` also installs the optional peers (Brax trainers, Playground's FingerTurnEasy).
+PEERS := $(VENV)/.peers
+$(PEERS): $(STAMP)
+	$(PY) -m pip install -q -e ".[dev,peers]"
+	@touch $(PEERS)
+
 test: $(STAMP)
 	$(PY) -m pytest -q -x --timeout=900 $(PYTEST_ARGS)
 
@@ -25,10 +31,10 @@ test-slow: $(STAMP)
 train: $(STAMP)
 	$(PY) -m dexjax.train $(ARGS)
 
-bench: $(STAMP)
+bench: $(PEERS)
 	$(PY) -m bench $(ARGS)
 
-bench-quick: $(STAMP)
+bench-quick: $(PEERS)
 	$(PY) -m bench --quick $(ARGS)
 
 experiments: $(STAMP)

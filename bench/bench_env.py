@@ -3,7 +3,11 @@
 Ours: ``jit(scan(vmap(env.step)))`` over N envs with fixed random actions; throughput is
 control steps (env steps) per second summed over envs. Peer: the same MJCF with the same
 timestep and solver settings stepped by ``mujoco.mj_step`` in one Python thread, one control
-step = ``sim_substeps`` ``mj_step`` calls.
+step = ``sim_substeps`` ``mj_step`` calls. Second peer (when ``playground`` is installed):
+MuJoCo Playground's ``FingerTurnEasy`` (dm_control finger: one 2-joint finger turning a hinged
+spinner, 4 substeps of 5 ms a 20 ms control step) under MJX with ``impl="jax"``, stepped by
+the same rollout at the same N, against our ``pointer`` task (the closest of ours: fingertips
+turning a hinged blade).
 """
 
 from __future__ import annotations
@@ -20,6 +24,8 @@ STEPS = 20  # control steps per timed scan
 
 
 def _ours(env, n: int, steps: int) -> float:
+    """Seconds for ``steps`` control steps of ``n`` vmapped envs (``reset``/``step``/
+    ``action_size``/``.obs`` interface: dexjax and Playground envs alike)."""
     keys = jax.random.split(jax.random.PRNGKey(0), n)
     st0 = jax.jit(jax.vmap(env.reset))(keys)
     acts = jax.random.uniform(jax.random.PRNGKey(1), (steps, n, env.action_size),
@@ -53,6 +59,16 @@ def _peer(env, control_steps: int) -> float:
     return time.perf_counter() - t0
 
 
+def _playground_finger():
+    """Playground's FingerTurnEasy under MJX (``impl="jax"``, DESIGN.md), or None."""
+    try:
+        from mujoco_playground import registry
+    except ImportError as e:
+        print(f"[bench env] Playground peer skipped: {e} (pip install playground)")
+        return None
+    return registry.load("FingerTurnEasy", config_overrides={"impl": "jax"})
+
+
 def run(quick: bool) -> list[dict]:
     import jax
 
@@ -74,6 +90,16 @@ def run(quick: bool) -> list[dict]:
             rows.append(row(f"env_step/{task}", f"N={n}", sec, n * steps / sec, "steps/s",
                             peer="mujoco C mj_step (1 core)", peer_throughput=peer_tp,
                             sim_substeps=env.cfg.sim_substeps, batch=n))
+    finger = _playground_finger()
+    if finger is not None:
+        pointer = {r["batch"]: r for r in rows if r["kernel"] == "env_step/pointer"}
+        for n in sizes:
+            steps = STEPS if n > 1 else 100
+            sec = _ours(finger, n, steps)
+            ours = pointer[n]
+            rows.append(row("env_step/pointer vs Playground", f"N={n}", ours["median_s"],
+                            ours["throughput"], "steps/s", peer="Playground FingerTurnEasy MJX",
+                            peer_throughput=n * steps / sec, peer_median_s=sec))
     return rows
 
 

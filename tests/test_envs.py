@@ -277,16 +277,14 @@ def test_brax_trainer_starts_on_reach():
     pytest.importorskip("brax", reason="brax is an optional extra (pip install dexjax[brax])")
     from brax.training.agents.ppo import train as ppo
 
-    from dexjax.envs.brax_compat import BraxEnv
+    from dexjax.envs.brax_compat import BraxEnv, patch_jax_for_brax
 
-    if not hasattr(jax, "device_put_replicated"):   # removed in jax 0.10 (DESIGN.md)
-        jax.device_put_replicated = lambda x, devices: jax.device_put(
-            jax.tree.map(lambda a: jnp.stack([a] * len(devices)), x), devices[0])
+    patch_jax_for_brax()
     env = BraxEnv(E.make("reach", episode_length=10))
     _, params, metrics = ppo.train(env, num_timesteps=64, episode_length=10, num_envs=4,
                                    batch_size=4, num_minibatches=1, unroll_length=4,
                                    num_evals=1, seed=0)
-    assert params is not None
+    assert params is not None and np.isfinite(float(metrics["eval/episode_reward"]))
 
 
 def test_render_writes_gif(tmp_path, pointer_bundle):

@@ -298,11 +298,17 @@ def test_fig10_tiny_runs(tmp_path):
     pytest.importorskip("dexjax.envs")
     root = Path(__file__).resolve().parents[1]
     out = subprocess.run([sys.executable, str(root / "experiments" / "fig10_mpc.py"), "--tiny",
-                          "--out", str(tmp_path)], capture_output=True, text=True, timeout=3000)
+                          "--part", "both", "--out", str(tmp_path)], capture_output=True,
+                         text=True, timeout=3000)
     if out.returncode == 3:  # the script's "env not ready" exit code
         pytest.skip(out.stderr[-300:])
     assert out.returncode == 0, out.stderr[-2000:]
-    assert (tmp_path / "fig10a_paths.png").exists() and (tmp_path / "fig10a_errors.csv").exists()
+    for f in ("fig10a_paths.png", "fig10a_errors.csv", "fig10b_paths.png", "fig10b_errors.csv",
+              "fig10b.md"):
+        assert (tmp_path / f).exists(), f
+    rows = (tmp_path / "fig10b_errors.csv").read_text().splitlines()
+    assert len(rows) == 1 + 2 * 1 * 2   # header + stages x targets x fingers
+    assert rows[1].startswith("1,") and rows[-1].startswith("3,")   # 1 update, then 3 total
 
 
 @pytest.mark.parametrize("chunk", [0, 8])

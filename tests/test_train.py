@@ -145,6 +145,10 @@ def test_resume_equals_uninterrupted_and_corrupt_fallback(tmp_path):
                                resume=str(tmp_path / "half"))
     for a, b in zip(jax.tree.leaves(res_full.state), jax.tree.leaves(res_resumed.state)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # The three calls differ only in host-loop fields: one build (one compile) serves all.
+    from dexjax.train import loop
+
+    assert loop._build(half) is loop._build(full)
     assert [h["env_steps"] for h in res_resumed.history] == [32, 64]
     assert res_full.history[-1]["eval/return"] == res_resumed.history[-1]["eval/return"]
     # A config that differs in more than the budget is refused on resume, naming the field.

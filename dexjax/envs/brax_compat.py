@@ -40,6 +40,17 @@ def _state_cls():
     return State
 
 
+def patch_jax_for_brax() -> None:
+    """Restores ``jax.device_put_replicated`` (removed in jax 0.10, still called by Brax
+    0.14.2's trainers) as a stacked copy of the tree, one row per device (DESIGN.md). Call it
+    before a Brax trainer; a no-op where jax still has the function."""
+    if not hasattr(jax, "device_put_replicated"):
+        import jax.numpy as jnp
+
+        jax.device_put_replicated = lambda x, devices: jax.tree_util.tree_map(
+            lambda a: jnp.stack([jnp.asarray(a)] * len(devices)), x)
+
+
 class BraxEnv:
     """Presents ``reset(rng)``, ``step(state, action)``, ``observation_size``, ``action_size``,
     ``backend`` and ``unwrapped`` like ``brax.envs.base.Env``; ``pipeline_state`` is our
@@ -78,3 +89,16 @@ class BraxEnv:
         st = self.env.step(state.pipeline_state, action)
         return state.replace(pipeline_state=st, obs=st.obs, reward=st.reward,
                              done=st.terminated, metrics={**state.metrics, **st.metrics})
+
+
+def _register() -> None:
+    """Makes ``isinstance(BraxEnv(...), brax.envs.Env)`` true (Brax's trainers check it)
+    without importing Brax where it is absent: a virtual subclass of its ``abc.ABC``."""
+    try:
+        from brax.envs.base import Env
+    except ImportError:
+        return
+    Env.register(BraxEnv)
+
+
+_register()

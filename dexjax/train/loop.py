@@ -102,6 +102,63 @@ def _check_finite(state: TrainState, chunk_metrics: dict[str, float], chunk: int
                              "here and the last checkpoint stays the previous valid one")
 
 
+# Fields that only steer the host loop: two configs that differ only in these compile to the
+# same programs, so ``_build`` reuses them (a resume, a longer run, a renamed run).
+_HOST_ONLY = ("train.total_env_steps", "train.run_name", "train.run_dir", "train.eval_every",
+              "train.video_every", "train.checkpoint_every", "train.max_checkpoints",
+              "train.tensorboard", "train.progress")
+_BUILT: dict[str, "_Built"] = {}
+_BUILT_MAX = 4
+
+
+@dataclasses.dataclass(frozen=True)
+class _Built:
+    """The compiled-once pieces of one config: env, train step pinned to its placement,
+    initialiser, agent adapter and evaluators."""
+
+    eval_env: Any
+    agent: Any
+    evaluate: Any
+    evaluate_random: Any
+    init: Any
+    train_step: Any
+    shardings: Any
+
+
+def _build(cfg: Config) -> _Built:
+    """Builds (or reuses) the programs of ``cfg``.
+
+    Every ``train`` call used to trace fresh closures, so a second call with the same config
+    (a resume, an extended budget, a sweep repeating a config) recompiled everything: XLA's
+    persistent cache does not help within a process because JAX's lowering caches number the
+    private functions of the second trace differently (measured: same program, different
+    cache key). Keyed on the config minus ``_HOST_ONLY`` fields; the last ``_BUILT_MAX``
+    builds are kept.
+    """
+    t = cfg.train
+    key = cfg.replace(**{f: getattr(Config().train, f.split(".")[1]) for f in _HOST_ONLY}
+                      ).to_json()
+    if key in _BUILT:
+        return _BUILT[key]
+    env = AutoReset(envs.make(cfg.env.task, cfg=cfg.env))
+    eval_env = envs.make(cfg.env.task, cfg=cfg.env)
+    init, train_step = step_lib.make(cfg, env)
+    agent = step_lib.make_agent(cfg, env.observation_size, env.action_size)
+    evaluate, evaluate_random = ev.make_evaluator(eval_env, agent, t.eval_episodes,
+                                                  t.eval_episode_length, t.seed)
+    # --- parallel (issue 9): the state placed on the data mesh (env, replay rows split;
+    # the rest replicated), the same train_step pinned to that placement (sharding.py).
+    mesh = sharding.make_mesh(cfg)
+    shardings = sharding.state_shardings(jax.eval_shape(init, jax.random.PRNGKey(t.seed)), mesh)
+    train_step = sharding.constrain_step(train_step, shardings, mesh)
+    # --- end parallel
+    built = _Built(eval_env, agent, evaluate, evaluate_random, init, train_step, shardings)
+    while len(_BUILT) >= _BUILT_MAX:
+        _BUILT.pop(next(iter(_BUILT)))
+    _BUILT[key] = built
+    return built
+
+
 def train(cfg: Config, resume: str | None = None) -> TrainResult:
     """Trains ``cfg`` (validated first) and returns a ``TrainResult``.
 
@@ -142,20 +199,11 @@ def train(cfg: Config, resume: str | None = None) -> TrainResult:
         (run_dir / "config.json").write_text(cfg.to_json())
 
     t = cfg.train
-    env = AutoReset(envs.make(cfg.env.task, cfg=cfg.env))
-    eval_env = envs.make(cfg.env.task, cfg=cfg.env)
-    init, train_step = step_lib.make(cfg, env)
-    agent = step_lib.make_agent(cfg, env.observation_size, env.action_size)
-    evaluate, evaluate_random = ev.make_evaluator(eval_env, agent, t.eval_episodes,
-                                                  t.eval_episode_length, t.seed)
-
-    # --- parallel (issue 9): the state placed on the data mesh (env, replay rows split;
-    # the rest replicated), the same train_step pinned to that placement (sharding.py).
-    mesh = sharding.make_mesh(cfg)
-    shardings = sharding.state_shardings(jax.eval_shape(init, jax.random.PRNGKey(t.seed)), mesh)
-    state = sharding.init_sharded(init, jax.random.PRNGKey(t.seed), shardings)
-    train_step = sharding.constrain_step(train_step, shardings, mesh)
-    # --- end parallel
+    built = _build(cfg)
+    eval_env, agent, evaluate, evaluate_random = (built.eval_env, built.agent, built.evaluate,
+                                                  built.evaluate_random)
+    shardings, train_step = built.shardings, built.train_step
+    state = sharding.init_sharded(built.init, jax.random.PRNGKey(t.seed), shardings)
     steps_per_chunk = t.chunk_length * t.num_envs
     num_chunks = -(-t.total_env_steps // steps_per_chunk)
     ckpt = Checkpointer(run_dir / "checkpoints", max_to_keep=t.max_checkpoints)
