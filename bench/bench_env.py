@@ -77,7 +77,8 @@ def run(quick: bool) -> list[dict]:
     on_gpu = jax.default_backend() == "gpu"
     # CPU stops at 1024: at 4096 envs the XLA CPU run of this rollout hung (0% CPU in
     # block_until_ready, jax 0.10.2, 2 cores); not investigated further.
-    sizes = [1, 256] if quick else ([1, 256, 4096, 16384] if on_gpu else [1, 256, 1024])
+    # GPU: the two sizes only (each size is one MJX compile; device time is scarce).
+    sizes = [1, 256] if quick else ([4096, 16384] if on_gpu else [1, 256, 1024])
     rows = []
     for task in E.TASKS:
         env = E.make(task)

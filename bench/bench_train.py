@@ -55,7 +55,9 @@ def run(quick: bool) -> list[dict]:
     else:
         sizes, chunk = ([2048], 100) if on_gpu else ([16], 50)
     rows = []
-    for task in ("reach", "pointer") if not quick else ("reach",):
+    # GPU: reach only (8 compiled variants for both tasks do not fit one 10-minute device call).
+    tasks = ("reach",) if quick or on_gpu else ("reach", "pointer")
+    for task in tasks:
         for n in sizes:
             common = {"env.task": task, "train.sac_updates_per_step": 4,
                       "train.model_update_every": 10, "train.plan_every": 10,
