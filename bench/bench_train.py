@@ -13,6 +13,8 @@ The peer of ``hvat`` is ``plain`` (target on one H100/H200: hvat >= 0.5x plain).
 
 from __future__ import annotations
 
+import sys
+
 import jax
 
 from bench.common import row, time_fn
@@ -76,6 +78,9 @@ def run(quick: bool) -> list[dict]:
             for name, over in variants.items():
                 cfg = _cfg(n, chunk, **{**common, **over})
                 res[name] = _steps_per_s(cfg, prefill_chunks=2)
+                # Partial results survive a device call that runs out of time.
+                print(f"[bench train] {task} {n} envs {name}: {res[name][0]:.4f} s/chunk, "
+                      f"{res[name][1]:.1f} env steps/s", file=sys.stderr, flush=True)
             split = {
                 "act_s": res["act"][0],
                 "sac_s": res["plain"][0] - res["act"][0],
