@@ -124,8 +124,7 @@ def run_b(args) -> dict:
     m = env.action_size
     zeros_u = jnp.zeros(m)
     stages = sorted({int(x) for x in str(args.model_updates).split(",")})
-    k_data, k_eval, k_model, k_train, k_goal = jax.random.split(
-        jax.random.PRNGKey(args.seed + 1), 5)
+    k_data, k_eval, k_model, k_train = jax.random.split(jax.random.PRNGKey(args.seed + 1), 4)
     t0 = time.perf_counter()
     steps = max(1, args.transitions // args.collect_envs)
     S, A = collect(env, k_data, args.collect_envs, steps)
@@ -154,7 +153,7 @@ def run_b(args) -> dict:
             return jax.vmap(to_s)(res.X), st.goal
         return jax.vmap(solve)(keys)
 
-    keys = jax.random.split(k_goal, args.targets)
+    keys = jax.random.split(jax.random.PRNGKey(args.seed), args.targets)  # (a)'s targets
     done, rows, all_tips, goals = 1, [], [], None
     for target in stages:
         todo = max(0, target - done)
@@ -188,6 +187,7 @@ def run_b(args) -> dict:
     _plot_stages(all_tips, goals, [r["updates"] for r in rows], out / "fig10b_paths.png")
     md = [f"# Fig. 10(b): iLQR-MPC planning on the learned GAN ensemble, acting on MJX "
           f"(horizon {args.horizon}, {args.steps} steps, {args.iterations} iterations)", "",
+          f"Command: `python experiments/fig10_mpc.py {' '.join(sys.argv[1:])}`", "",
           f"Model: 3-member GAN ensemble (chi {dcfg.chi}, hidden {args.hidden}, batch "
           f"{args.batch}) trained on {s.shape[0]} random-policy transitions; one-step error is "
           "eq. 31 on 4 held-out 50-step trajectories.", "",
