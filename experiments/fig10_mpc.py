@@ -100,6 +100,7 @@ def run_a(args) -> dict:
     _plot(tips, goals, out / "fig10a_paths.png")
     md = [f"# Fig. 10(a): iLQR-MPC on true MJX dynamics (horizon {args.horizon}, "
           f"{args.steps} steps, {args.iterations} iterations)", "",
+          f"Command: `python experiments/fig10_mpc.py {' '.join(sys.argv[1:])}`", "",
           "| target | finger 1 error (m) start -> end | finger 2 error (m) start -> end |",
           "|---|---|---|"]
     md += [f"| {i} | {err0[i, 0]:.4f} -> {errT[i, 0]:.4f} | {err0[i, 1]:.4f} -> {errT[i, 1]:.4f} |"
