@@ -109,7 +109,10 @@ def test_bad_config_raises_before_compiling(monkeypatch):
         dexjax.train(Config().replace(**{"replay.hvat_fraction": 2.0}))
 
 
-@pytest.mark.parametrize("hvat, chi, seeds", [(False, 0.4, 2), (True, 0.0, 1)])
+# The GAN-off run is slow-marked: it is one more full HVAT compile (~80 s of the CPU suite's
+# 15-minute budget), and chi = 0 itself is covered by test_dynamics (chi 0 == regression).
+@pytest.mark.parametrize("hvat, chi, seeds", [
+    (False, 0.4, 2), pytest.param(True, 0.0, 1, marks=pytest.mark.slow)])
 def test_switch_smoke(tmp_path, hvat, chi, seeds):
     # HVAT off (plain SAC, here with 2 seeds vmapped in one jit and a video) and GAN off.
     cfg = tiny(**{"train.hvat": hvat, "dynamics.chi": chi, "train.run_dir": str(tmp_path),
