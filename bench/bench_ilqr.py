@@ -180,15 +180,22 @@ def _run_batch(batch: int, quick: bool) -> list[dict]:
     ref_costs = [reference_ilqr(p, X0[i], U0[i], G[i], cfg_ref)[2] for i in range(n_ref)]
     ref_s = (time.perf_counter() - t0) / n_ref * batch
 
-    for ls in ("sequential", "parallel"):
+    # "map": lax.map over problems in one jit (planner.batch_solver, the CPU default of HVAT
+    # planning); on the GPU it would serialise 4096 solves, so it is timed on CPU only.
+    variants = [("sequential", "vmap"), ("parallel", "vmap")]
+    if jax.default_backend() == "cpu":
+        variants.append(("parallel", "map"))
+    for ls, mode in variants:
         cfg = PlannerConfig(horizon=HOR, max_iterations=ITERS, line_search=ls)
-        solve = jax.jit(jax.vmap(lambda x0, U, g: planner.ilqr(mlp, cost, x0, U, cfg, p, g)))
+        solve = jax.jit(planner.batch_solver(
+            lambda x0, U, g: planner.ilqr(mlp, cost, x0, U, cfg, p, g), mode))
         t = time_fn(lambda: solve(X0, U0, G), warmup=1, repeats=2 if quick else 3)
         _, _, info = solve(X0, U0, G)
         fl = float(np.sum(_flops(np.asarray(info.iterations), np.asarray(info.num_backward_passes),
                                  np.asarray(info.num_rollouts))))
         gflops = fl / t["median_s"] / 1e9
-        rows.append(row(f"ilqr_{ls}", size, t["median_s"], batch / t["median_s"], "problems/s",
+        name = f"ilqr_{ls}" + ("_lax_map" if mode == "map" else "")
+        rows.append(row(name, size, t["median_s"], batch / t["median_s"], "problems/s",
                         peer="reference iLQR (python loops, 1 problem at a time)",
                         peer_throughput=batch / ref_s,
                         final_mean_cost=float(jnp.mean(info.cost_final)),

@@ -114,6 +114,11 @@ class PlannerConfig:
     linearize_chunk: int = 5
     """Time steps whose dynamics Jacobians are formed at once (0: the whole horizon); bounds
     the JVP activations of a large vmapped batch so they stay in cache (bench_ilqr)."""
+    batch_mode: str = "auto"
+    """How a batch of planning problems (HVAT) is solved: ``"vmap"`` (one batched solve: every
+    loop runs until the slowest problem ends; the GPU's choice), ``"map"`` (``lax.map``, one
+    problem after another inside the same jit; 2x faster at B64 on a 2-core CPU, see
+    bench/README.md) or ``"auto"`` (map on a single CPU device, vmap otherwise)."""
     regularization: str = "state"
     """``"state"`` (V'_xx + mu I, eqs. 11-12) or ``"control"`` (Q_uu + mu I)."""
     second_order: bool = False
@@ -371,6 +376,7 @@ class Config:
         _positive_int("planner.num_parallel_alphas", p.num_parallel_alphas)
         _nonnegative("planner.line_search_chunk", p.line_search_chunk)
         _nonnegative("planner.linearize_chunk", p.linearize_chunk)
+        _choice("planner.batch_mode", p.batch_mode, ("auto", "vmap", "map"))
         _choice("planner.regularization", p.regularization, ("state", "control"))
         _nonnegative("planner.tolerance", p.tolerance)
 

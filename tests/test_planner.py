@@ -348,3 +348,26 @@ def test_unrolled_cholesky_matches_lapack(x64):
         assert not bool(ok)
         _, ok = lqr._spd_solve_small(A.at[0, 0].set(jnp.nan), B)
         assert not bool(ok)
+
+
+@pytest.mark.parametrize("mode", ["map", "vmap", "auto"])
+def test_batch_solver_modes_equal_python_loop(mode):
+    """``batch_solver`` (HVAT planning's batching) solves each problem as alone, in every mode."""
+    A = jnp.array([[1.0, 0.1], [0.0, 1.0]])
+    Bm = jnp.array([[0.0], [0.1]])
+    dyn_fn = lambda p, x, u: A @ x + Bm @ u + p * jnp.sin(x)  # noqa: E731
+    cost_fn = lambda g, x, u, t: jnp.sum((x - g) ** 2) + 0.1 * jnp.sum(u ** 2)  # noqa: E731
+    cfg = PlannerConfig(horizon=5, max_iterations=5)
+    X0 = jnp.array([[1.0, 0.0], [0.5, -0.5], [-1.0, 0.2]])
+    G = jnp.zeros((3, 2))
+
+    def one(x0, g):
+        return planner.ilqr(dyn_fn, cost_fn, x0, jnp.zeros((5, 1)), cfg, 0.05, g)[:2]
+
+    Xb, Ub = jax.jit(planner.batch_solver(one, mode))(X0, G)
+    for i in range(3):
+        Xi, Ui = jax.jit(one)(X0[i], G[i])
+        np.testing.assert_allclose(Ub[i], Ui, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(Xb[i], Xi, rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="batch mode"):
+        planner.batch_solver(one, "pmap")

@@ -344,3 +344,24 @@ def ilqr(dynamics_fn: DynamicsFn, cost_fn: CostFn, x0: jax.Array, U0: jax.Array,
                     converged=c.converged, num_backward_passes=c.passes,
                     num_rollouts=c.rollouts)
     return c.X, c.U, info
+
+
+def batch_solver(fn: Callable, mode: str = "auto") -> Callable:
+    """Maps ``fn(*args)`` over the leading axis of every arg, for a batch of planning problems.
+
+    Args:
+      fn: one problem, e.g. ``lambda x0, goal: ilqr(...)``.
+      mode: ``"vmap"`` (one batched program; loops run to the slowest problem), ``"map"``
+        (``lax.map``: problems one after another in the same jit) or ``"auto"`` (``"map"`` on a
+        single CPU device, where it measured 2x faster at B64, ``"vmap"`` elsewhere, including
+        a CPU device mesh, whose batch axis is split across devices).
+    Returns:
+      ``batched(*args)`` with outputs stacked on a leading batch axis in both modes.
+    """
+    if mode == "auto":
+        mode = "map" if (jax.default_backend() == "cpu" and jax.device_count() == 1) else "vmap"
+    if mode == "vmap":
+        return jax.vmap(fn)
+    if mode != "map":
+        raise ValueError(f"batch mode must be 'auto', 'vmap' or 'map', got {mode!r}")
+    return lambda *args: jax.lax.map(lambda a: fn(*a), args)

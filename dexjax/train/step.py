@@ -196,7 +196,8 @@ def make(cfg: Config, env) -> tuple[Callable, Callable]:
                                       dyn_params=params, cost_params=goal)
             return X, jnp.clip(U, -1.0, 1.0), info
 
-        X, U, info = jax.vmap(solve)(start.s, goals, jax.random.split(k_pol, B))
+        X, U, info = planner.batch_solver(solve, cfg.planner.batch_mode)(
+            start.s, goals, jax.random.split(k_pol, B))
         # Re-roll the clipped plan in the model, so stored (s, a, s') are consistent.
         X = jax.vmap(lambda x0, u: planner.rollout(dyn.predict, params, x0, u))(X[:, 0], U)
         s, s_next = X[:, :-1], X[:, 1:]
