@@ -13,6 +13,7 @@ The peer of ``hvat`` is ``plain`` (target on one H100/H200: hvat >= 0.5x plain).
 
 from __future__ import annotations
 
+import os
 import sys
 
 import jax
@@ -74,6 +75,10 @@ def run(quick: bool) -> list[dict]:
                 "hvat-model": {"train.hvat": True, "train.plan_every": 10**9},
                 "hvat": {"train.hvat": True},
             }
+            # BENCH_TRAIN_VARIANTS=hvat (comma list) times a subset, e.g. on a short GPU lease.
+            keep = os.environ.get("BENCH_TRAIN_VARIANTS")
+            if keep:
+                variants = {k: v for k, v in variants.items() if k in keep.split(",")}
             res = {}
             for name, over in variants.items():
                 cfg = _cfg(n, chunk, **{**common, **over})
@@ -81,6 +86,10 @@ def run(quick: bool) -> list[dict]:
                 # Partial results survive a device call that runs out of time.
                 print(f"[bench train] {task} {n} envs {name}: {res[name][0]:.4f} s/chunk, "
                       f"{res[name][1]:.1f} env steps/s", file=sys.stderr, flush=True)
+            if set(res) != set(("act", "plain", "hvat-model", "hvat")):
+                rows += [row(f"train step {k} ({task})", f"{n} envs x {chunk}", v[0], v[1],
+                             "env steps/s", batch=n) for k, v in res.items()]
+                continue
             split = {
                 "act_s": res["act"][0],
                 "sac_s": res["plain"][0] - res["act"][0],
