@@ -29,7 +29,6 @@ import functools
 import time
 
 import jax
-import jax.numpy as jnp
 
 from bench.common import row, time_fn
 
@@ -55,17 +54,13 @@ def _ours_sac(task: str, n: int, k: int, chunk: int, hvat: bool) -> float:
 
 def _ours_ppo(task: str, n: int, t: int, iters: int) -> float:
     from dexjax import envs
-    from dexjax.agents import ppo
     from dexjax.config import PPOConfig
     from dexjax.envs.wrappers import AutoReset
-    from dexjax.train.onpolicy import Carry, make_chunk
+    from dexjax.train.onpolicy import _init_seed, make_chunk
 
     env = AutoReset(envs.make(task))
     cfg = PPOConfig(rollout_length=t, hidden_sizes=(64, 64), num_epochs=4, num_minibatches=4)
-    k_agent, k_env, k_loop = jax.random.split(jax.random.PRNGKey(0), 3)
-    carry = {"c": Carry(ppo.init(k_agent, cfg, env.observation_size, env.action_size),
-                        jax.jit(jax.vmap(env.reset))(jax.random.split(k_env, n)), k_loop,
-                        jnp.zeros((n,), jnp.float32))}
+    carry = {"c": jax.jit(lambda k: _init_seed(env, cfg, n, k))(jax.random.PRNGKey(0))}
     chunk = make_chunk(env, cfg, iters)
 
     def once():

@@ -206,6 +206,16 @@ def run_b(args) -> dict:
             "one_step_error": [r["one_step_error"] for r in rows], "wall_s": wall}
 
 
+def _draw_paths(ax, tips: np.ndarray, goal: np.ndarray, dot: int, star: int) -> None:
+    """Both fingertip paths ``tips [T+1, 2, 3]`` of one episode on a 3-D axis: start dot,
+    target star (``goal [2, 3]``), green finger 1, red finger 2 (the paper's colours)."""
+    for k, colour in enumerate(("green", "red")):
+        p = tips[:, k]
+        ax.plot(p[:, 0], p[:, 1], p[:, 2], color=colour, lw=1.5, label=f"finger {k + 1}")
+        ax.scatter(*p[0], color=colour, marker="o", s=dot)
+        ax.scatter(*goal[k], color=colour, marker="*", s=star)
+
+
 def _plot_stages(all_tips: list, goals: np.ndarray, stages: list, path: Path) -> None:
     """One row of 3-D path panels per training stage (start dot, target star, finger colour)."""
     import matplotlib
@@ -217,11 +227,7 @@ def _plot_stages(all_tips: list, goals: np.ndarray, stages: list, path: Path) ->
     for j, tips in enumerate(all_tips):
         for i in range(n):
             ax = fig.add_subplot(r, n, j * n + i + 1, projection="3d")
-            for k, colour in enumerate(("green", "red")):
-                p = tips[i, :, k]
-                ax.plot(p[:, 0], p[:, 1], p[:, 2], color=colour, lw=1.5)
-                ax.scatter(*p[0], color=colour, marker="o", s=20)
-                ax.scatter(*goals[i, k], color=colour, marker="*", s=100)
+            _draw_paths(ax, tips[i], goals[i], dot=20, star=100)
             ax.set_title(f"{stages[j]} updates, target {i}", fontsize=8)
             ax.tick_params(labelsize=5)
     fig.tight_layout()
@@ -238,11 +244,7 @@ def _plot(tips: np.ndarray, goals: np.ndarray, path: Path) -> None:
     fig = plt.figure(figsize=(4 * n, 4))
     for i in range(n):
         ax = fig.add_subplot(1, n, i + 1, projection="3d")
-        for k, colour in enumerate(("green", "red")):
-            p = tips[i, :, k]
-            ax.plot(p[:, 0], p[:, 1], p[:, 2], color=colour, lw=1.5, label=f"finger {k + 1}")
-            ax.scatter(*p[0], color=colour, marker="o", s=30)
-            ax.scatter(*goals[i, k], color=colour, marker="*", s=120)
+        _draw_paths(ax, tips[i], goals[i], dot=30, star=120)
         ax.set_title(f"target {i}")
         ax.set_xlabel("x (m)"), ax.set_ylabel("y (m)"), ax.set_zlabel("z (m)")
     fig.axes[0].legend(loc="upper left", fontsize=8)
