@@ -1,0 +1,140 @@
+"""GPU diagnostic for the batched iLQR (issue 8): where a 4096-problem solve spends its time and
+what the linearisation chunk and matmul precision buy. Not part of ``make bench`` (its sizes
+are for a GPU); run ``python -m bench.ilqr_sweep [--batch B] [--out DIR]``.
+
+Same model, cost and sizes as ``bench/bench_ilqr.py`` (MLP 24+4 -> 256 -> 256 -> 24, H = 15,
+20 iterations, parallel line search with 8 step sizes). Rows:
+
+* components, each jitted and vmapped over the batch on one fixed trajectory: ``linearize``
+  (chunk 5 and whole horizon), ``backward_pass``, the 8-alpha closed-loop search, one rollout;
+* whole solves: linearisation chunk x ``jax.default_matmul_precision`` (``highest`` = full
+  fp32, ``tensorfloat32``, ``bfloat16``, and the backend default), with the mean final cost
+  and its relative difference to the fp32 solve, so "where is TF32 safe" is a measurement.
+
+Each row is printed as one JSON line as soon as it is measured (a device call that runs out of
+time keeps what it printed) and all rows go to ``<out>/ilqr_sweep.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import contextlib
+import functools
+import json
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from bench.bench_ilqr import HOR, ITERS, M, N, _flops, _matmul_gflops, _params, cost, mlp
+from bench.common import time_fn
+from dexjax import planner
+from dexjax.config import PlannerConfig
+
+ilqr_lib = importlib.import_module("dexjax.planner.ilqr")
+
+
+def _precision(p: str | None):
+    return contextlib.nullcontext() if p is None else jax.default_matmul_precision(p)
+
+
+def components(X0, U0, G, p, chunk_sizes=(5, 0)) -> list[dict]:
+    """Times the pieces of one iteration, each vmapped over the batch."""
+    cfg = PlannerConfig(horizon=HOR, max_iterations=ITERS, line_search="parallel")
+    X = jax.jit(jax.vmap(lambda x0, U: planner.rollout(mlp, p, x0, U)))(X0, U0)
+    rows = []
+    lin = None
+    for ch in chunk_sizes:
+        f = jax.jit(jax.vmap(lambda X, U, g, ch=ch: planner.linearize(mlp, cost, p, g, X, U,
+                                                                        chunk=ch)))
+        t = time_fn(lambda: f(X, U0, G), warmup=1, repeats=5)
+        rows.append({"piece": f"linearize chunk={ch}", **t})
+        lin = f(X, U0, G)
+    mu = jnp.full((X0.shape[0],), 0.1)
+    bwd = jax.jit(jax.vmap(lambda lin, mu: planner.backward_pass(lin, mu, "state")))
+    rows.append({"piece": "backward_pass", **time_fn(lambda: bwd(lin, mu), warmup=1, repeats=5)})
+    bp = bwd(lin, mu)
+    cost0 = jax.vmap(lambda X, U, g: planner.trajectory_cost(cost, g, X, U))(X, U0, G)
+
+    def search_one(X, U, bp, c0, g):
+        fwd = functools.partial(ilqr_lib._closed_loop, mlp, p, cost, g, X, U, bp,
+                                dtype=jnp.float32)
+        return ilqr_lib._search_parallel(fwd, c0, X, U, cfg, jnp.float32, jnp.array(True))
+
+    srch = jax.jit(jax.vmap(search_one))
+    rows.append({"piece": f"search ({cfg.num_parallel_alphas} alphas)",
+                 **time_fn(lambda: srch(X, U0, bp, cost0, G), warmup=1, repeats=5)})
+    roll = jax.jit(jax.vmap(lambda x0, U: planner.rollout(mlp, p, x0, U)))
+    rows.append({"piece": "rollout", **time_fn(lambda: roll(X0, U0), warmup=1, repeats=5)})
+    return rows
+
+
+def solve_row(X0, U0, G, p, *, chunk: int, precision: str | None, iters: int = ITERS) -> dict:
+    cfg = PlannerConfig(horizon=HOR, max_iterations=iters, line_search="parallel",
+                        linearize_chunk=chunk)
+    with _precision(precision):
+        solve = jax.jit(jax.vmap(lambda x0, U, g: planner.ilqr(mlp, cost, x0, U, cfg, p, g)))
+        t = time_fn(lambda: solve(X0, U0, G), warmup=1, repeats=3)
+        _, _, info = solve(X0, U0, G)
+    fl = float(np.sum(_flops(np.asarray(info.iterations), np.asarray(info.num_backward_passes),
+                             np.asarray(info.num_rollouts))))
+    return {"piece": "solve", "linearize_chunk": chunk, "precision": precision or "default",
+            "max_iterations": iters, **t, "gflops": fl / t["median_s"] / 1e9,
+            "final_mean_cost": float(jnp.mean(info.cost_final)),
+            "initial_mean_cost": float(jnp.mean(info.cost_initial)),
+            "mean_iterations": float(jnp.mean(info.iterations)),
+            "max_iterations_run": int(jnp.max(info.iterations)),
+            "final_costs": np.asarray(info.cost_final)}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--batch", type=int, default=4096 if jax.default_backend() == "gpu" else 16)
+    ap.add_argument("--out", default="bench/results")
+    ap.add_argument("--skip-components", action="store_true")
+    args = ap.parse_args(argv)
+    kp, kx, kg = jax.random.split(jax.random.PRNGKey(0), 3)
+    p = _params(kp)
+    B = args.batch
+    X0, G = jax.random.normal(kx, (B, N)), jax.random.normal(kg, (B, N))
+    U0 = jnp.zeros((B, HOR, M))
+    rows = [{"piece": "fp32 matmul 2048^3 (default precision)", "gflops": _matmul_gflops()}]
+    with jax.default_matmul_precision("highest"):
+        rows.append({"piece": "fp32 matmul 2048^3 (highest)", "gflops": _matmul_gflops()})
+    with jax.default_matmul_precision("tensorfloat32"):
+        rows.append({"piece": "fp32 matmul 2048^3 (tensorfloat32)", "gflops": _matmul_gflops()})
+
+    def emit(r):
+        r = {"device": jax.devices()[0].device_kind, "batch": B, **r}
+        rows.append(r)
+        print(json.dumps({k: v for k, v in r.items() if k != "final_costs"}), flush=True)
+
+    for r in rows[:3]:
+        print(json.dumps(r), flush=True)
+    if not args.skip_components:
+        for r in components(X0, U0, G, p):
+            emit(r)
+    ref = None
+    for chunk, prec in [(5, None), (0, None), (0, "highest"), (0, "tensorfloat32"),
+                        (0, "bfloat16")]:
+        r = solve_row(X0, U0, G, p, chunk=chunk, precision=prec)
+        if prec == "highest":
+            ref = r["final_costs"]
+        if ref is not None:
+            rel = np.abs(r["final_costs"] - ref) / np.maximum(np.abs(ref), 1e-12)
+            r["median_rel_cost_diff_vs_highest"] = float(np.median(rel))
+            r["p95_rel_cost_diff_vs_highest"] = float(np.percentile(rel, 95))
+        emit(r)
+    emit(solve_row(X0, U0, G, p, chunk=0, precision=None, iters=1))
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "ilqr_sweep.json").write_text(json.dumps(
+        [{k: v for k, v in r.items() if k != "final_costs"} for r in rows], indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
