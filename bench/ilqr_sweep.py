@@ -72,16 +72,32 @@ def components(X0, U0, G, p, chunk_sizes=(5, 0)) -> list[dict]:
     return rows
 
 
-def solve_row(X0, U0, G, p, *, chunk: int, precision: str | None, iters: int = ITERS) -> dict:
+def _model_at(precision: str):
+    """The bench MLP with its matmuls (and their JVPs) at ``precision``; the Riccati pass,
+    costs and feedback products stay at the backend default."""
+    def f(p, x, u):
+        with jax.default_matmul_precision(precision):
+            return mlp(p, x, u)
+    return f
+
+
+_MODELS = {"": mlp, "tensorfloat32": _model_at("tensorfloat32"),
+           "bfloat16": _model_at("bfloat16")}
+
+
+def solve_row(X0, U0, G, p, *, chunk: int, precision: str | None, iters: int = ITERS,
+              model_precision: str = "") -> dict:
     cfg = PlannerConfig(horizon=HOR, max_iterations=iters, line_search="parallel",
                         linearize_chunk=chunk)
+    f = _MODELS[model_precision]
     with _precision(precision):
-        solve = jax.jit(jax.vmap(lambda x0, U, g: planner.ilqr(mlp, cost, x0, U, cfg, p, g)))
+        solve = jax.jit(jax.vmap(lambda x0, U, g: planner.ilqr(f, cost, x0, U, cfg, p, g)))
         t = time_fn(lambda: solve(X0, U0, G), warmup=1, repeats=3)
         _, _, info = solve(X0, U0, G)
     fl = float(np.sum(_flops(np.asarray(info.iterations), np.asarray(info.num_backward_passes),
                              np.asarray(info.num_rollouts))))
     return {"piece": "solve", "linearize_chunk": chunk, "precision": precision or "default",
+            "model_precision": model_precision or "same",
             "max_iterations": iters, **t, "gflops": fl / t["median_s"] / 1e9,
             "final_mean_cost": float(jnp.mean(info.cost_final)),
             "initial_mean_cost": float(jnp.mean(info.cost_initial)),
@@ -118,9 +134,10 @@ def main(argv=None) -> int:
         for r in components(X0, U0, G, p):
             emit(r)
     ref = None
-    for chunk, prec in [(5, None), (0, None), (0, "highest"), (0, "tensorfloat32"),
-                        (0, "bfloat16")]:
-        r = solve_row(X0, U0, G, p, chunk=chunk, precision=prec)
+    for chunk, prec, mprec in [(5, None, ""), (0, None, ""), (0, "highest", ""),
+                               (0, "tensorfloat32", ""), (0, "bfloat16", ""),
+                               (0, None, "tensorfloat32"), (0, None, "bfloat16")]:
+        r = solve_row(X0, U0, G, p, chunk=chunk, precision=prec, model_precision=mprec)
         if prec == "highest":
             ref = r["final_costs"]
         if ref is not None:
