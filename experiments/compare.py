@@ -81,12 +81,18 @@ METHODS: dict[str, dict] = {
     "hvat_sac_no_gan": {"train.agent": "sac", "train.hvat": True, "dynamics.chi": 0.0},
     "hvat_sac_no_conf": {"train.agent": "sac", "train.hvat": True,
                          "sac.confidence_weighting": False},
+    # Not one of the paper's methods: HVAT-SAC with 4x the planning rounds, 2x the start
+    # states and half of every minibatch from the HVAT buffer (scaled from the budget's
+    # settings in ``method_config``), to see whether more HVAT data changes the answer.
+    "hvat_sac_dense": {"train.agent": "sac", "train.hvat": True},
 }
+DENSE = "hvat_sac_dense"
 MAIN = ("hvat_sac", "sac", "ppo", "ddpg", "a2c", "pg")
 ABLATIONS = ("hvat_sac", "sac", "hvat_sac_no_gan", "hvat_sac_no_conf")
 LABELS = {"hvat_sac": "HVAT-SAC (ours)", "sac": "SAC", "ppo": "PPO", "ddpg": "DDPG",
           "a2c": "A2C", "pg": "PG", "hvat_sac_no_gan": "HVAT-SAC, GAN off (chi=0)",
-          "hvat_sac_no_conf": "HVAT-SAC, confidence weighting off"}
+          "hvat_sac_no_conf": "HVAT-SAC, confidence weighting off",
+          "hvat_sac_dense": "HVAT-SAC, 4x planning, 50% HVAT batches"}
 ABLATION_LABELS = {**LABELS, "sac": "HVAT off (plain SAC)"}
 
 
@@ -160,6 +166,12 @@ def method_config(method: str, task: str, budget: Budget, seeds: int, env_steps:
     chunk = budget.eval_interval // envs
     over.update(budget.common)
     over.update(budget.onpolicy if on else budget.offpolicy)
+    if method == DENSE:
+        base = Config()
+        pe = over.get("train.plan_every", base.train.plan_every)
+        pb = over.get("train.plan_batch", base.train.plan_batch)
+        over.update({"train.plan_every": max(1, pe // 4), "train.plan_batch": 2 * pb,
+                     "replay.hvat_fraction": 0.5})
     if on and chunk % over.get("ppo.rollout_length", 64):
         raise ValueError(f"chunk {chunk} is not a multiple of ppo.rollout_length")
     over.update({"env.task": task, "train.num_envs": envs, "train.chunk_length": chunk,
