@@ -70,6 +70,39 @@ def _table5(rows: list[dict], key: str, digits: int) -> list[str]:
     return md
 
 
+def verdict(h: dict | None, b: dict | None) -> str:
+    """HVAT-SAC (``h``) against a baseline (``b``) at one threshold, from their CI rows."""
+    if h is None or b is None:
+        return ""
+    hp, bp = _num(h["steps_iqm"]), _num(b["steps_iqm"])
+    if not math.isfinite(hp) and not math.isfinite(bp):
+        return "neither"
+    if _num(h["steps_hi"]) < _num(b["steps_lo"]):
+        return "faster"
+    if _num(b["steps_hi"]) < _num(h["steps_lo"]):
+        return "slower"
+    return "tie"
+
+
+def claims(task: str, rows: list[dict]) -> list[str]:
+    """Markdown table: HVAT-SAC vs every other method at each threshold (see ``verdict``)."""
+    by: dict[str, dict] = {}
+    for r in rows:
+        by.setdefault(r["method"], {})[str(_num(r["threshold"]))] = r
+    if "hvat_sac" not in by:
+        return []
+    md = [f"Task `{task}`, HVAT-SAC against:", "",
+          "| baseline | " + " | ".join(f"score {t}" for t in THRESHOLDS) + " |",
+          "|---|" + "---|" * len(THRESHOLDS)]
+    for m, rr in by.items():
+        if m == "hvat_sac":
+            continue
+        md.append(f"| {m} | " + " | ".join(
+            verdict(by["hvat_sac"].get(str(float(t))), rr.get(str(float(t))))
+            for t in THRESHOLDS) + " |")
+    return md + [""]
+
+
 def build(compare: Path, fig14: Path, out: Path) -> str:
     meta = json.loads((compare / "meta.json").read_text()) if (compare / "meta.json").exists() \
         else {}
@@ -169,8 +202,15 @@ def build(compare: Path, fig14: Path, out: Path) -> str:
                "HVAT-SAC needs fewer samples than SAC, PPO, DDPG, PG and A2C (Fig. 12, "
                "Table 5), nor the ablation effects. Run the `--gpu-sized` study.", ""]
     else:
-        md += ["Read the target tables above: a claim holds here only where HVAT-SAC's "
-               "first-crossing CI lies entirely below the other method's.", ""]
+        md += ["Computed from the Table 5 CSVs: for each baseline and threshold, HVAT-SAC is "
+               "**faster** / **slower** only where the two 95 % CIs of the first-crossing "
+               "step do not overlap; otherwise the budget cannot tell them apart (\"tie\"). "
+               "\"neither\" = neither method's IQM reached the level.", ""]
+        for task in meta.get("tasks", []):
+            md += claims(task, _read(compare / f"table5_{task}.csv"))
+    notes = compare / "notes.md"
+    if notes.exists():
+        md += ["## Notes on this run (written by hand)", "", notes.read_text().strip(), ""]
     text = "\n".join(md) + "\n"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(text)

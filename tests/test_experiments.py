@@ -100,3 +100,23 @@ def test_fig14_pointer_tiny(tmp_path):
     for f in ("fig14_pointer.png", "fig14_angles.csv", "fig14.md"):
         assert (tmp_path / f).exists(), f
     assert math.isfinite(res["final_abs_error_deg"])
+
+
+def test_report_verdict_from_ci_rows():
+    """HVAT-SAC is 'faster'/'slower' only when the first-crossing CIs do not overlap."""
+    from experiments import report
+
+    def r(iqm, lo, hi):
+        return {"steps_iqm": str(iqm), "steps_lo": str(lo), "steps_hi": str(hi)}
+
+    assert report.verdict(r(100, 80, 120), r(300, 200, 400)) == "faster"
+    assert report.verdict(r(300, 200, 400), r(100, 80, 120)) == "slower"
+    assert report.verdict(r(100, 80, 250), r(300, 200, 400)) == "tie"
+    assert report.verdict(r("inf", "inf", "inf"), r("inf", 300, "inf")) == "neither"
+    assert report.verdict(r(100, 80, 120), r("inf", 500, "inf")) == "faster"
+    assert report.verdict(None, r(1, 1, 1)) == ""
+    rows = [{"method": m, "threshold": t, **r(*v)} for m, t, v in [
+        ("hvat_sac", "0.25", (1, 1, 1)), ("hvat_sac", "0.5", (5, 4, 6)),
+        ("sac", "0.25", (2, 2, 2)), ("sac", "0.5", (5, 3, 7))]]
+    md = "\n".join(report.claims("reach", rows))
+    assert "| sac | faster | tie |" in md
