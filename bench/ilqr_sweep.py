@@ -134,9 +134,10 @@ def main(argv=None) -> int:
         for r in components(X0, U0, G, p):
             emit(r)
     ref = None
+    # Most informative first: a call that runs out of time keeps the rows printed so far.
     for chunk, prec, mprec in [(5, None, ""), (0, None, ""), (0, "highest", ""),
-                               (0, "tensorfloat32", ""), (0, "bfloat16", ""),
-                               (0, None, "tensorfloat32"), (0, None, "bfloat16")]:
+                               (0, None, "tensorfloat32"), (0, "tensorfloat32", ""),
+                               (0, None, "bfloat16"), (0, "bfloat16", "")]:
         r = solve_row(X0, U0, G, p, chunk=chunk, precision=prec, model_precision=mprec)
         if prec == "highest":
             ref = r["final_costs"]
