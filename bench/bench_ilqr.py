@@ -186,7 +186,11 @@ def _run_batch(batch: int, quick: bool) -> list[dict]:
     if jax.default_backend() == "cpu":
         variants.append(("parallel", "map"))
     for ls, mode in variants:
-        cfg = PlannerConfig(horizon=HOR, max_iterations=ITERS, line_search=ls)
+        # vmap on CPU: linearise 5 steps at a time (cache-sized, PlannerConfig docs);
+        # otherwise the default whole-horizon linearisation.
+        chunk = 5 if (mode == "vmap" and jax.default_backend() == "cpu") else 0
+        cfg = PlannerConfig(horizon=HOR, max_iterations=ITERS, line_search=ls,
+                            linearize_chunk=chunk)
         solve = jax.jit(planner.batch_solver(
             lambda x0, U, g: planner.ilqr(mlp, cost, x0, U, cfg, p, g), mode))
         t = time_fn(lambda: solve(X0, U0, G), warmup=1, repeats=2 if quick else 3)
@@ -204,6 +208,7 @@ def _run_batch(batch: int, quick: bool) -> list[dict]:
                         ours_mean_cost_first=float(jnp.mean(info.cost_final[:n_ref])),
                         mean_iterations=float(jnp.mean(info.iterations)),
                         mean_rollouts=float(jnp.mean(info.num_rollouts)),
+                        linearize_chunk=chunk,
                         gflops=gflops, matmul_gflops=peak, fraction_of_matmul=gflops / peak,
                         batch=batch))
     return rows

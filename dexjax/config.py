@@ -111,9 +111,11 @@ class PlannerConfig:
     """Step sizes the sequential search evaluates at once (one vmapped rollout), in order; the
     first (largest) decreasing one wins, so the accepted step equals the one-at-a-time search's.
     1 is the classical loop; 0 evaluates the whole grid at once (branch-free)."""
-    linearize_chunk: int = 5
-    """Time steps whose dynamics Jacobians are formed at once (0: the whole horizon); bounds
-    the JVP activations of a large vmapped batch so they stay in cache (bench_ilqr)."""
+    linearize_chunk: int = 0
+    """Time steps whose dynamics Jacobians are formed at once (0: the whole horizon). 0 is
+    fastest for one problem at a time (``batch_mode="map"``, the CPU default: 1.2x over 5 at
+    B16, bench_ilqr); under a large ``vmap`` on CPU, 5 keeps the JVP activations in cache
+    (1.3x over 0 at B64)."""
     batch_mode: str = "auto"
     """How a batch of planning problems (HVAT) is solved: ``"vmap"`` (one batched solve: every
     loop runs until the slowest problem ends; the GPU's choice), ``"map"`` (``lax.map``, one
