@@ -7,7 +7,8 @@ Same model, cost and sizes as ``bench/bench_ilqr.py`` (MLP 24+4 -> 256 -> 256 ->
 
 * components, each jitted and vmapped over the batch on one fixed trajectory: ``linearize``
   (chunk 5 and whole horizon), ``backward_pass``, the 8-alpha closed-loop search, one rollout;
-* whole solves: linearisation chunk x ``jax.default_matmul_precision`` (``highest`` = full
+* whole solves: linearisation chunk, ``scan_unroll`` (1 vs the horizon) and
+  ``jax.default_matmul_precision`` (``highest`` = full
   fp32, ``tensorfloat32``, ``bfloat16``, and the backend default), with the mean final cost
   and its relative difference to the fp32 solve, so "where is TF32 safe" is a measurement.
 
@@ -86,9 +87,9 @@ _MODELS = {"": mlp, "tensorfloat32": _model_at("tensorfloat32"),
 
 
 def solve_row(X0, U0, G, p, *, chunk: int, precision: str | None, iters: int = ITERS,
-              model_precision: str = "") -> dict:
+              model_precision: str = "", unroll: int = 1) -> dict:
     cfg = PlannerConfig(horizon=HOR, max_iterations=iters, line_search="parallel",
-                        linearize_chunk=chunk)
+                        linearize_chunk=chunk, scan_unroll=unroll)
     f = _MODELS[model_precision]
     with _precision(precision):
         solve = jax.jit(jax.vmap(lambda x0, U, g: planner.ilqr(f, cost, x0, U, cfg, p, g)))
@@ -97,7 +98,7 @@ def solve_row(X0, U0, G, p, *, chunk: int, precision: str | None, iters: int = I
     fl = float(np.sum(_flops(np.asarray(info.iterations), np.asarray(info.num_backward_passes),
                              np.asarray(info.num_rollouts))))
     return {"piece": "solve", "linearize_chunk": chunk, "precision": precision or "default",
-            "model_precision": model_precision or "same",
+            "model_precision": model_precision or "same", "scan_unroll": unroll,
             "max_iterations": iters, **t, "gflops": fl / t["median_s"] / 1e9,
             "final_mean_cost": float(jnp.mean(info.cost_final)),
             "initial_mean_cost": float(jnp.mean(info.cost_initial)),
@@ -135,10 +136,12 @@ def main(argv=None) -> int:
             emit(r)
     ref = None
     # Most informative first: a call that runs out of time keeps the rows printed so far.
-    for chunk, prec, mprec in [(5, None, ""), (0, None, ""), (0, "highest", ""),
-                               (0, None, "tensorfloat32"), (0, "tensorfloat32", ""),
-                               (0, None, "bfloat16"), (0, "bfloat16", "")]:
-        r = solve_row(X0, U0, G, p, chunk=chunk, precision=prec, model_precision=mprec)
+    for chunk, prec, mprec, unroll in [
+            (5, None, "", 1), (0, None, "", 1), (0, None, "", HOR), (0, "highest", "", 1),
+            (0, None, "tensorfloat32", 1), (0, "tensorfloat32", "", 1),
+            (0, None, "bfloat16", 1), (0, "bfloat16", "", 1)]:
+        r = solve_row(X0, U0, G, p, chunk=chunk, precision=prec, model_precision=mprec,
+                      unroll=unroll)
         if prec == "highest":
             ref = r["final_costs"]
         if ref is not None:

@@ -116,6 +116,10 @@ class PlannerConfig:
     fastest for one problem at a time (``batch_mode="map"``, the CPU default: 1.2x over 5 at
     B16, bench_ilqr); under a large ``vmap`` on CPU, 5 keeps the JVP activations in cache
     (1.3x over 0 at B64)."""
+    scan_unroll: int = 1
+    """``lax.scan`` unroll factor of the rollouts and the Riccati pass (1 = a loop; the horizon
+    = straight-line code). No effect on CPU (measured B16: 0.272 vs 0.274 s, 3x the compile
+    time); on a GPU it removes loop trips (bench/ilqr_sweep.py)."""
     batch_mode: str = "auto"
     """How a batch of planning problems (HVAT) is solved: ``"vmap"`` (one batched solve: every
     loop runs until the slowest problem ends; the GPU's choice), ``"map"`` (``lax.map``, one
@@ -378,6 +382,7 @@ class Config:
         _positive_int("planner.num_parallel_alphas", p.num_parallel_alphas)
         _nonnegative("planner.line_search_chunk", p.line_search_chunk)
         _nonnegative("planner.linearize_chunk", p.linearize_chunk)
+        _positive_int("planner.scan_unroll", p.scan_unroll)
         _choice("planner.batch_mode", p.batch_mode, ("auto", "vmap", "map"))
         _choice("planner.regularization", p.regularization, ("state", "control"))
         _nonnegative("planner.tolerance", p.tolerance)

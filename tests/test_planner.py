@@ -333,6 +333,26 @@ def test_chunked_sequential_search_equals_one_at_a_time(x64, chunk):
     assert np.all(np.asarray(ic.num_rollouts) >= np.asarray(ir.num_rollouts))
 
 
+@pytest.mark.parametrize("over", [{"scan_unroll": 10}, {"scan_unroll": 3},
+                                  {"linearize_chunk": 4}])
+def test_unroll_and_linearize_chunk_do_not_change_the_solve(x64, over):
+    """``scan_unroll`` and ``linearize_chunk`` are speed settings only: the whole batched solve
+    (iterations, backward passes, controls, costs) equals the default one."""
+    kp, kx, ku, kg = jax.random.split(jax.random.PRNGKey(7), 4)
+    params = _mlp_params(kp)
+    X0 = jax.random.normal(kx, (4, N_NL))
+    U0 = jax.random.normal(ku, (4, 10, M_NL))
+    goals = 2.0 * jax.random.normal(kg, (4, N_NL))
+    ref_cfg = PlannerConfig(horizon=10, max_iterations=6, line_search="parallel")
+    _, Ur, ir = _batch(ref_cfg, params, X0, U0, goals)
+    _, Uc, ic = _batch(dataclasses.replace(ref_cfg, **over), params, X0, U0, goals)
+    np.testing.assert_allclose(Uc, Ur, atol=1e-9)
+    np.testing.assert_allclose(ic.cost_final, ir.cost_final, rtol=1e-10)
+    np.testing.assert_array_equal(ic.iterations, ir.iterations)
+    np.testing.assert_array_equal(ic.num_backward_passes, ir.num_backward_passes)
+    assert np.all(np.asarray(ic.cost_final) < np.asarray(ic.cost_initial))
+
+
 def test_unrolled_cholesky_matches_lapack(x64):
     from dexjax.planner import lqr
 

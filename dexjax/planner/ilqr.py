@@ -104,11 +104,13 @@ class _OuterCarry(NamedTuple):
 
 
 # ---------------------------------------------------------------------- rollouts and costs
-def rollout(dynamics_fn: DynamicsFn, dyn_params, x0: jax.Array, U: jax.Array) -> jax.Array:
+def rollout(dynamics_fn: DynamicsFn, dyn_params, x0: jax.Array, U: jax.Array,
+            unroll: int = 1) -> jax.Array:
     """Open-loop rollout.
 
     Args:
       x0: ``[n]``; U: ``[H, m]``.
+      unroll: ``lax.scan`` unroll factor (``PlannerConfig.scan_unroll``).
     Returns:
       ``X`` ``[H+1, n]`` with ``X[0] = x0``.
     """
@@ -116,7 +118,7 @@ def rollout(dynamics_fn: DynamicsFn, dyn_params, x0: jax.Array, U: jax.Array) ->
         xn = dynamics_fn(dyn_params, x, u)
         return xn, xn
 
-    _, Xs = lax.scan(step, x0, U)
+    _, Xs = lax.scan(step, x0, U, unroll=unroll)
     return jnp.concatenate([x0[None], Xs])
 
 
@@ -161,14 +163,14 @@ def _safe(c: jax.Array, dtype) -> jax.Array:
 
 
 def _closed_loop(dynamics_fn, dyn_params, cost_fn, cost_params, X, U, bp: BackwardResult,
-                 alpha, dtype):
+                 alpha, dtype, unroll: int = 1):
     """Forward pass ``u_t = U_t + alpha k_t + K_t (x_t - X_t)``; returns (X, U, safe cost)."""
     def step(x, inp):
         xr, ur, k, K = inp
         u = ur + alpha * k + K @ (x - xr)
         return dynamics_fn(dyn_params, x, u), (x, u)
 
-    xH, (Xs, Un) = lax.scan(step, X[0], (X[:-1], U, bp.k, bp.K))
+    xH, (Xs, Un) = lax.scan(step, X[0], (X[:-1], U, bp.k, bp.K), unroll=unroll)
     Xn = jnp.concatenate([Xs, xH[None]])
     return Xn, Un, _safe(trajectory_cost(cost_fn, cost_params, Xn, Un), dtype)
 
@@ -283,7 +285,7 @@ def ilqr(dynamics_fn: DynamicsFn, cost_fn: CostFn, x0: jax.Array, U0: jax.Array,
     """
     dtype = jnp.result_type(x0.dtype, U0.dtype, jnp.float32)
     x0, U0 = x0.astype(dtype), U0.astype(dtype)
-    X0 = rollout(dynamics_fn, dyn_params, x0, U0)
+    X0 = rollout(dynamics_fn, dyn_params, x0, U0, cfg.scan_unroll)
     cost0 = _safe(trajectory_cost(cost_fn, cost_params, X0, U0), dtype)
     search = _search_parallel if cfg.line_search == "parallel" else _search_sequential
     tol = jnp.asarray(cfg.tolerance, dtype)
@@ -294,12 +296,13 @@ def ilqr(dynamics_fn: DynamicsFn, cost_fn: CostFn, x0: jax.Array, U0: jax.Array,
             return active & (~s.trial.found) & (~s.small) & (s.mu <= cfg.mu_max)
 
         def body(s: _InnerCarry):
-            bp = backward_pass(lin, s.mu, cfg.regularization)
+            bp = backward_pass(lin, s.mu, cfg.regularization, cfg.scan_unroll)
             expected = -(bp.dv1 + bp.dv2)
             small = bp.ok & (expected <= tol * jnp.abs(c.cost))
             run = bp.ok & ~small
             forward = functools.partial(_closed_loop, dynamics_fn, dyn_params, cost_fn,
-                                        cost_params, c.X, c.U, bp, dtype=dtype)
+                                        cost_params, c.X, c.U, bp, dtype=dtype,
+                                        unroll=cfg.scan_unroll)
             # Under vmap this cond becomes a select (both sides run) and ``run`` gates the
             # search's own loop; unbatched it skips the search.
             trial = lax.cond(run, lambda: search(forward, c.cost, c.X, c.U, cfg, dtype, run),

@@ -138,8 +138,8 @@ def _spd_solve(A: jax.Array, B: jax.Array):
     return cho_solve((chol, True), B), jnp.all(jnp.isfinite(chol))
 
 
-def backward_pass(lin: Linearization, mu: jax.Array, regularization: str = "state"
-                  ) -> BackwardResult:
+def backward_pass(lin: Linearization, mu: jax.Array, regularization: str = "state",
+                  unroll: int = 1) -> BackwardResult:
     """Regularised Riccati recursion from ``t = H-1`` down to 0 (eqs. 9-12).
 
     ``"state"`` regularisation adds ``mu I`` to ``V'_xx`` inside ``Q_uu`` and ``Q_ux``, as in
@@ -151,6 +151,7 @@ def backward_pass(lin: Linearization, mu: jax.Array, regularization: str = "stat
 
     The Q blocks come from one product ``Z^T V' Z`` with ``Z = [f_x f_u]`` (two matmuls a step
     instead of six); the regulariser ``mu Z^T Z`` is formed for all steps outside the scan.
+    ``unroll`` is the scan's unroll factor (``PlannerConfig.scan_unroll``).
     """
     H, n, m = lin.fu.shape
     dt = lin.lx.dtype
@@ -196,5 +197,5 @@ def backward_pass(lin: Linearization, mu: jax.Array, regularization: str = "stat
         return (vx, vxx, ok & ok_t), (k, K, k @ qu, 0.5 * k @ (quu @ k))
 
     init = (lin.lx[-1], lin.lxx[-1], jnp.array(True))
-    (_, _, ok), (k, K, d1, d2) = lax.scan(step, init, xs, reverse=True)
+    (_, _, ok), (k, K, d1, d2) = lax.scan(step, init, xs, reverse=True, unroll=unroll)
     return BackwardResult(k=k, K=K, dv1=jnp.sum(d1), dv2=jnp.sum(d2), ok=ok)
