@@ -9,12 +9,15 @@ The split comes from configs that switch pieces off, all measured in the same pr
 
 SAC time = plain - act; model time = hvat-model - plain; planning = hvat - hvat-model.
 The peer of ``hvat`` is ``plain`` (target on one H100/H200: hvat >= 0.5x plain).
+Each variant's compile time is printed on its own (AOT ``lower().compile()``);
+``BENCH_TRAIN_PREFILL`` (default 2) sets the chunks run before timing.
 """
 
 from __future__ import annotations
 
 import os
 import sys
+import time
 
 import jax
 
@@ -34,16 +37,24 @@ def _cfg(num_envs: int, chunk: int, **over) -> Config:
     return Config().replace(**base).validate()
 
 
-def _steps_per_s(cfg: Config, prefill_chunks: int) -> tuple[float, float]:
+def _steps_per_s(cfg: Config, prefill_chunks: int, label: str = "") -> tuple[float, float]:
     env = AutoReset(make(cfg.env.task, cfg=cfg.env))
     init, train_step = step_lib.make(cfg, env)
     state = jax.jit(init)(jax.random.PRNGKey(0))
+    # Compile ahead of time so the compile time is known (and printed) on its own: the full
+    # HVAT program is the slowest compile of the project (GPU: MJX + GAN + iLQR + SAC).
+    t0 = time.perf_counter()
+    chunk = step_lib.run_chunk.lower(state, train_step=train_step,
+                                     length=cfg.train.chunk_length).compile()
+    print(f"[bench train] {label}: compiled in {time.perf_counter() - t0:.1f} s",
+          file=sys.stderr, flush=True)
+    prefill_chunks = int(os.environ.get("BENCH_TRAIN_PREFILL", prefill_chunks))
     for _ in range(prefill_chunks):  # fill buffers, fit the model once, so every piece runs
-        state, _ = step_lib.run_chunk(state, train_step, cfg.train.chunk_length)
+        state, _ = chunk(state)
     holder = {"s": state}
 
     def once():
-        holder["s"], m = step_lib.run_chunk(holder["s"], train_step, cfg.train.chunk_length)
+        holder["s"], m = chunk(holder["s"])
         return m
 
     t = time_fn(once, warmup=1, repeats=3)
@@ -82,7 +93,7 @@ def run(quick: bool) -> list[dict]:
             res = {}
             for name, over in variants.items():
                 cfg = _cfg(n, chunk, **{**common, **over})
-                res[name] = _steps_per_s(cfg, prefill_chunks=2)
+                res[name] = _steps_per_s(cfg, prefill_chunks=2, label=f"{task} {n} envs {name}")
                 # Partial results survive a device call that runs out of time.
                 print(f"[bench train] {task} {n} envs {name}: {res[name][0]:.4f} s/chunk, "
                       f"{res[name][1]:.1f} env steps/s", file=sys.stderr, flush=True)
