@@ -48,8 +48,13 @@ def _train_small(tiny: bool, out: Path) -> Path:
         over.update({**TINY.common, **TINY.offpolicy, "train.num_envs": 4,
                      "train.chunk_length": 50, "train.total_env_steps": 400})
     else:
-        over.update({"env.episode_length": 200, "train.total_env_steps": 50_000,
-                     "train.eval_episode_length": 200, "train.chunk_length": 100})
+        # The compare study's cpu-small settings, which turned the pointer to a normalised
+        # score of 0.79 (IQM of 5 seeds) in 100k env steps (experiments/results/
+        # compare-cpu-pointer-100k); ~5 min for one seed on 2 CPU cores.
+        from experiments.compare import DEFAULT
+
+        over.update({**DEFAULT.common, **DEFAULT.offpolicy, "train.total_env_steps": 100_000,
+                     "train.chunk_length": 100})
     res = dexjax.train(Config().replace(**over).validate())
     return res
 
@@ -130,7 +135,14 @@ def run(args) -> dict:
         gif_note = f"`{gif.name}` (episode 0)"
     except Exception as e:  # rendering needs EGL; the figure must not depend on it
         gif_note = f"GIF skipped: {e}"
-    origin = "tiny smoke run" if args.tiny and not args.run_dir else "trained run"
+    origin = ("tiny smoke run" if args.tiny and not args.run_dir else
+              f"trained run: {cfg.train.agent.upper()}{' + HVAT' if cfg.train.hvat else ''}, "
+              f"{cfg.train.total_env_steps} env steps, {cfg.train.num_envs} envs, "
+              f"nets {cfg.sac.hidden_sizes}")
+    try:
+        run_dir = Path(run_dir).resolve().relative_to(ROOT)
+    except ValueError:
+        pass
     md = ["# Fig. 14: pointer angle under the trained HVAT-SAC policy", "",
           f"Policy: seed 0 of `{run_dir}` ({origin}); {args.targets} random "
           f"targets, {args.steps} steps of {cfg.env.ctrl_dt} s.", "",
