@@ -7,7 +7,7 @@ issue's target (HVAT-SAC <= 0.6x SAC's env steps at every threshold, CIs apart a
 hardest) only from what was measured. A tiny budget is labelled as a smoke test whose numbers
 say nothing about the paper's claim.
 
-Usage: ``python -m experiments report [--compare DIR] [--fig14 DIR] [--out docs/RESULTS.md]``.
+Usage: ``python -m experiments report [--compare DIR[,DIR...]] [--fig14 DIR] [--out docs/RESULTS.md]``.
 """
 
 from __future__ import annotations
@@ -103,7 +103,25 @@ def claims(task: str, rows: list[dict]) -> list[str]:
     return md + [""]
 
 
-def build(compare: Path, fig14: Path, out: Path) -> str:
+def build_many(compares: list[Path], fig14: Path, out: Path) -> str:
+    """One ``RESULTS.md`` for several studies (each a ``compare.py --out`` folder), in order;
+    Figs. 13-14 once, after the last."""
+    if len(compares) == 1:
+        return build(compares[0], fig14, out)
+    parts = []
+    for i, c in enumerate(compares):
+        text = build(c, fig14 if i == len(compares) - 1 else out / "_none", out, write=False)
+        body = text.split("\n", 1)[1]
+        parts.append(f"# Study {i + 1} of {len(compares)}: `{c.name}`\n" + body)
+    md = ("# dexjax results: the comparison of Section 3.3 (Fig. 12, Table 5, Figs. 13-14)\n\n"
+          + "".join(f"{i + 1}. `{_rel(c, out)}`\n" for i, c in enumerate(compares)) + "\n"
+          + "\n---\n\n".join(parts))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(md)
+    return md
+
+
+def build(compare: Path, fig14: Path, out: Path, write: bool = True) -> str:
     meta = json.loads((compare / "meta.json").read_text()) if (compare / "meta.json").exists() \
         else {}
     budget = meta.get("budget", "?")
@@ -212,18 +230,20 @@ def build(compare: Path, fig14: Path, out: Path) -> str:
     if notes.exists():
         md += ["## Notes on this run (written by hand)", "", notes.read_text().strip(), ""]
     text = "\n".join(md) + "\n"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(text)
+    if write:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(text)
     return text
 
 
 def main(argv=None) -> str:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--compare", default=str(ROOT / "experiments" / "results" / "compare"))
+    p.add_argument("--compare", default=str(ROOT / "experiments" / "results" / "compare"),
+                   help="a compare.py output folder, or a comma list of them (one section each)")
     p.add_argument("--fig14", default=str(ROOT / "experiments" / "results" / "fig14"))
     p.add_argument("--out", default=str(ROOT / "docs" / "RESULTS.md"))
     a = p.parse_args(argv)
-    text = build(Path(a.compare), Path(a.fig14), Path(a.out))
+    text = build_many([Path(c) for c in a.compare.split(",") if c], Path(a.fig14), Path(a.out))
     print(f"wrote {a.out} ({len(text.splitlines())} lines)")
     return text
 

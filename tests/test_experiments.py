@@ -90,6 +90,8 @@ def test_compare_and_report_tiny(tmp_path, oracle_cache):
     assert len(rows) == 1 + 3 * 4  # header + methods x thresholds
     md = report.build(out, tmp_path / "nofig14", tmp_path / "RESULTS.md")
     assert "Tiny smoke budget" in md and "Table 5" in md
+    both = report.build_many([out, out], tmp_path / "nofig14", tmp_path / "R2.md")
+    assert "# Study 2 of 2" in both and both.count("### Env steps to first reach") == 2
 
 
 @pytest.mark.slow
