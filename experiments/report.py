@@ -49,6 +49,12 @@ def _ci(point: str, lo: str, hi: str, digits: int = 0) -> str:
     return f"{f(p)} [{f(a)}, {f(b)}]"
 
 
+def _point(v: str) -> str:
+    """An IQM step count without its interval ("not reached" when infinite)."""
+    x = _num(v)
+    return f"{x:.0f}" if math.isfinite(x) else "not reached"
+
+
 def _rel(path: Path, out: Path) -> str:
     return os.path.relpath(path, out.parent)
 
@@ -184,8 +190,8 @@ def build(compare: Path, fig14: Path, out: Path, write: bool = True) -> str:
                    "CIs non-overlapping |", "|---|---|---|---|---|"]
             for r in tgt:
                 ratio = _num(r["ratio"])
-                md.append(f"| {r['threshold']} | {_ci(r['hvat_sac_steps'], 'nan', 'nan')} | "
-                          f"{_ci(r['sac_steps'], 'nan', 'nan')} | "
+                md.append(f"| {r['threshold']} | {_point(r['hvat_sac_steps'])} | "
+                          f"{_point(r['sac_steps'])} | "
                           f"{'n/a' if not math.isfinite(ratio) else f'{ratio:.2f}'} | "
                           f"{r['ci_non_overlapping']} |")
             ok = all(r["ratio_ok"] == "True" for r in tgt) and all(
