@@ -19,7 +19,6 @@ time keeps what it printed) and all rows go to ``<out>/ilqr_sweep.json``.
 from __future__ import annotations
 
 import argparse
-import importlib
 import contextlib
 import functools
 import json
@@ -34,8 +33,7 @@ from bench.bench_ilqr import HOR, ITERS, M, N, _flops, _matmul_gflops, _params, 
 from bench.common import time_fn
 from dexjax import planner
 from dexjax.config import PlannerConfig
-
-ilqr_lib = importlib.import_module("dexjax.planner.ilqr")
+from dexjax.planner.ilqr import _closed_loop, _search_parallel
 
 
 def _precision(p: str | None):
@@ -45,7 +43,8 @@ def _precision(p: str | None):
 def components(X0, U0, G, p, chunk_sizes=(5, 0)) -> list[dict]:
     """Times the pieces of one iteration, each vmapped over the batch."""
     cfg = PlannerConfig(horizon=HOR, max_iterations=ITERS, line_search="parallel")
-    X = jax.jit(jax.vmap(lambda x0, U: planner.rollout(mlp, p, x0, U)))(X0, U0)
+    roll = jax.jit(jax.vmap(lambda x0, U: planner.rollout(mlp, p, x0, U)))
+    X = roll(X0, U0)
     rows = []
     lin = None
     for ch in chunk_sizes:
@@ -61,14 +60,13 @@ def components(X0, U0, G, p, chunk_sizes=(5, 0)) -> list[dict]:
     cost0 = jax.vmap(lambda X, U, g: planner.trajectory_cost(cost, g, X, U))(X, U0, G)
 
     def search_one(X, U, bp, c0, g):
-        fwd = functools.partial(ilqr_lib._closed_loop, mlp, p, cost, g, X, U, bp,
+        fwd = functools.partial(_closed_loop, mlp, p, cost, g, X, U, bp,
                                 dtype=jnp.float32)
-        return ilqr_lib._search_parallel(fwd, c0, X, U, cfg, jnp.float32, jnp.array(True))
+        return _search_parallel(fwd, c0, X, U, cfg, jnp.float32, jnp.array(True))
 
     srch = jax.jit(jax.vmap(search_one))
     rows.append({"piece": f"search ({cfg.num_parallel_alphas} alphas)",
                  **time_fn(lambda: srch(X, U0, bp, cost0, G), warmup=1, repeats=5)})
-    roll = jax.jit(jax.vmap(lambda x0, U: planner.rollout(mlp, p, x0, U)))
     rows.append({"piece": "rollout", **time_fn(lambda: roll(X0, U0), warmup=1, repeats=5)})
     return rows
 
