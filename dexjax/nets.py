@@ -86,16 +86,53 @@ class ValueNetwork(nn.Module):
 POLAR_INIT_STDDEV = (1.0 / 8.0) ** 0.25
 
 
+class _Affine(nn.Module):
+    """Declares the ``kernel [in, features]`` and ``bias [features]`` of one ``nn.Dense`` (same
+    names, shapes, initialisers and RNG stream) and returns them without applying them."""
+
+    in_features: int
+    features: int
+    kernel_init: Callable = nn.linear.default_kernel_init
+
+    @nn.compact
+    def __call__(self) -> tuple[jax.Array, jax.Array]:
+        kernel = self.param("kernel", self.kernel_init, (self.in_features, self.features))
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
+        return kernel, bias
+
+
+def fold_polar(conv: dict, dense: dict) -> tuple[jax.Array, jax.Array]:
+    """The one ``Dense(d -> hidden)`` that a polar block's conv + Dense compose into.
+
+    There is no nonlinearity between the kernel-1 conv and the Dense, so with conv weights
+    ``w [C]``, ``b [C]`` and Dense ``W [d C, H]``, ``W_b [H]``:
+    ``Dense(flatten(x_i w_c + b_c)) = x @ W_eff + b_eff`` with
+    ``W_eff[i] = sum_c w_c W[i C + c]`` (``[d, H]``) and ``b_eff = sum_{i,c} b_c W[i C + c] + W_b``.
+
+    Args:
+      conv: ``{"kernel": [1, C], "bias": [C]}``; dense: ``{"kernel": [d C, H], "bias": [H]}``.
+    Returns:
+      ``(W_eff [d, H], b_eff [H])``.
+    """
+    c = conv["kernel"].shape[-1]
+    w = dense["kernel"].reshape(-1, c, dense["kernel"].shape[-1])  # [d, C, H]
+    return (jnp.einsum("c,dch->dh", conv["kernel"][0], w),
+            jnp.einsum("c,dch->h", conv["bias"], w) + dense["bias"])
+
+
 class PolarBlock(nn.Module):
     """One polar micro-block of Dyn_theta / Disc_eps (paper Section 2.1, Fig. 3; Table 2).
 
     A kernel-1, stride-1 1-D convolution over the element axis with ``channels`` output
     channels and one input channel gives every element ``x_i`` its own "polarity" features
-    ``w_c * x_i + b_c`` (weights shared across elements). A kernel-1 conv over a
-    one-channel signal is exactly a Dense(channels) on a trailing singleton axis, which is how
-    it is written here (same maths, no conv batching rules). Then flatten, Dense + ReLU.
+    ``w_c * x_i + b_c`` (weights shared across elements); they are flattened and go through
+    Dense + ReLU. Parameters: ``conv`` (``kernel [1, C]``, ``bias [C]``, the conv as a
+    Dense(C) on a trailing singleton axis) and ``dense`` (``kernel [d C, H]``, ``bias [H]``).
 
-    Input ``[..., d]`` -> polarity ``[..., d, channels]`` -> flat ``[..., d * channels]``
+    Computed folded: conv and Dense are both affine, so they compose into one
+    ``Dense(d -> H)`` (``fold_polar``), formed once a call from the parameters and applied to
+    the batch: ``d H`` multiply-adds an example instead of ``d C H`` (C = 16 x fewer), the
+    same function of the same parameters (gradients flow through the fold). Input ``[..., d]``
     -> output ``[..., hidden]``.
     """
 
@@ -104,10 +141,12 @@ class PolarBlock(nn.Module):
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
+        d = x.shape[-1]
         init = nn.initializers.normal(stddev=POLAR_INIT_STDDEV)
-        p = nn.Dense(self.channels, kernel_init=init, name="conv")(x[..., None])
-        p = p.reshape(*x.shape[:-1], x.shape[-1] * self.channels)
-        return nn.relu(nn.Dense(self.hidden, name="dense")(p))
+        kc, bc = _Affine(1, self.channels, init, name="conv")()
+        kd, bd = _Affine(d * self.channels, self.hidden, name="dense")()
+        w, b = fold_polar({"kernel": kc, "bias": bc}, {"kernel": kd, "bias": bd})
+        return nn.relu(x @ w + b)
 
 
 class PolarNet(nn.Module):
@@ -131,3 +170,40 @@ class PolarNet(nn.Module):
             x = PolarBlock(self.channels, self.hidden, name=f"polar_{i}")(x)
         sizes = [self.hidden] * (self.num_mapping_layers - 1) + [self.out_size]
         return MLP(sizes, name="mapping")(x)
+
+
+class FoldedPolarNet(nn.Module):
+    """A ``PolarNet`` with every polar block folded into one ``Dense + ReLU`` (``fold_polar_net``):
+    the same function, for evaluation only (train the ``PolarNet``). ``[..., d] -> [..., out]``."""
+
+    out_size: int
+    num_polar_layers: int = 2
+    hidden: int = 256
+    num_mapping_layers: int = 3
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        for i in range(self.num_polar_layers):
+            x = nn.relu(nn.Dense(self.hidden, name=f"polar_{i}")(x))
+        sizes = [self.hidden] * (self.num_mapping_layers - 1) + [self.out_size]
+        return MLP(sizes, name="mapping")(x)
+
+
+def fold_polar_net(net: PolarNet, params: dict) -> tuple[FoldedPolarNet, dict]:
+    """Pre-folds a ``PolarNet``'s polar blocks for repeated evaluation with fixed parameters
+    (planning: the model is called ``H x iterations x line-search`` times with one parameter
+    set, so the fold is done once here instead of in every call).
+
+    Args:
+      net: the ``PolarNet``; params: one member's ``{"params": ...}`` as ``net.init`` made it.
+    Returns:
+      ``(folded_net, folded_params)`` with ``folded_net.apply(folded_params, x)`` equal to
+      ``net.apply(params, x)`` up to float rounding.
+    """
+    p = params["params"]
+    folded = {f"polar_{i}": dict(zip(("kernel", "bias"), fold_polar(p[f"polar_{i}"]["conv"],
+                                                                    p[f"polar_{i}"]["dense"])))
+              for i in range(net.num_polar_layers)}
+    folded["mapping"] = p["mapping"]
+    return (FoldedPolarNet(net.out_size, net.num_polar_layers, net.hidden,
+                           net.num_mapping_layers), {"params": folded})

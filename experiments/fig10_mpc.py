@@ -163,7 +163,7 @@ def run_b(args) -> dict:
             state, _ = round_fn[todo](state, s, a, s1, jax.random.fold_in(k_train, target))
             done += todo
         one_step = float(jnp.mean(dyn.short_span_errors(state.params, S_ev, A_ev)))
-        Sx, g = solve_all(state.params, keys)
+        Sx, g = solve_all(dyn.fold(state.params), keys)  # polar layers pre-folded
         tips = _tips(np.asarray(Sx), H)
         goals = np.asarray(g).reshape(-1, 2, 3)
         errT = np.linalg.norm(tips[:, -1] - goals, axis=-1)

@@ -7,7 +7,8 @@ issue's target (HVAT-SAC <= 0.6x SAC's env steps at every threshold, CIs apart a
 hardest) only from what was measured. A tiny budget is labelled as a smoke test whose numbers
 say nothing about the paper's claim.
 
-Usage: ``python -m experiments report [--compare DIR[,DIR...]] [--fig14 DIR] [--out docs/RESULTS.md]``.
+Usage:
+``python -m experiments report [--compare DIR[,DIR...]] [--fig14 DIR] [--out docs/RESULTS.md]``.
 """
 
 from __future__ import annotations

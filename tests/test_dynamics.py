@@ -20,7 +20,7 @@ import pytest
 from dexjax import dynamics as dyn
 from dexjax.config import DynamicsConfig
 from dexjax.dynamics import gan
-from dexjax.nets import POLAR_INIT_STDDEV, PolarBlock, PolarNet
+from dexjax.nets import POLAR_INIT_STDDEV, PolarBlock, PolarNet, fold_polar_net
 from dexjax.types import Transition
 
 N, M = 4, 2
@@ -75,6 +75,61 @@ def test_polar_block_shapes_and_init():
     assert abs(POLAR_INIT_STDDEV**2 - math.sqrt(1 / 8)) < 1e-12
     net = PolarNet(out_size=3, hidden=8, channels=4)
     assert net.apply(net.init(jax.random.key(2), x), x).shape == (5, 3)
+
+
+def _polar_block_unfolded(p, x):
+    """Oracle: the block as Section 2.1 describes it, conv features then Dense + ReLU."""
+    feat = x[..., None] * p["conv"]["kernel"][0] + p["conv"]["bias"]        # [..., d, C]
+    flat = feat.reshape(*x.shape[:-1], -1)                                   # [..., d C]
+    return jax.nn.relu(flat @ p["dense"]["kernel"] + p["dense"]["bias"])
+
+
+def test_polar_block_folded_equals_conv_then_dense():
+    x = jax.random.normal(jax.random.key(0), (6, 7))
+    blk = PolarBlock(channels=16, hidden=8)
+    p = blk.init(jax.random.key(1), x)
+    np.testing.assert_allclose(blk.apply(p, x), _polar_block_unfolded(p["params"], x),
+                               rtol=1e-5, atol=1e-6)
+    # Same function of the same parameters -> the same gradients (training is unchanged).
+    loss_f = lambda q: jnp.sum(blk.apply(q, x) ** 2)  # noqa: E731
+    loss_u = lambda q: jnp.sum(_polar_block_unfolded(q["params"], x) ** 2)  # noqa: E731
+    for a, b in zip(jax.tree.leaves(jax.grad(loss_f)(p)), jax.tree.leaves(jax.grad(loss_u)(p))):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+    # The parameters are those of an nn.Dense pair: same tree, shapes and initial values.
+    import flax.linen as nn
+
+    class DensePair(nn.Module):
+        @nn.compact
+        def __call__(self, x):
+            init = nn.initializers.normal(stddev=POLAR_INIT_STDDEV)
+            f = nn.Dense(16, kernel_init=init, name="conv")(x[..., None])
+            return nn.Dense(8, name="dense")(f.reshape(*x.shape[:-1], -1))
+
+    ref = DensePair().init(jax.random.key(1), x)
+    assert jax.tree.structure(ref) == jax.tree.structure(p)
+    for a, b in zip(jax.tree.leaves(ref), jax.tree.leaves(p)):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_fold_keeps_every_prediction(trained, data):
+    net = PolarNet(out_size=3, hidden=8, channels=4)
+    x = jax.random.normal(jax.random.key(3), (5, 7))
+    q = net.init(jax.random.key(4), x)
+    fnet, fq = fold_polar_net(net, q)
+    np.testing.assert_allclose(fnet.apply(fq, x), net.apply(q, x), rtol=1e-5, atol=1e-6)
+    p = trained[0].params
+    f = dyn.fold(p)
+    assert dyn.fold(f) is f
+    s, a = data.s[:32], data.action[:32]
+    for fn in (dyn.predict, dyn.predict_members, dyn.uncertainty, dyn.confidence):
+        np.testing.assert_allclose(jax.vmap(lambda s_, a_: fn(f, s_, a_))(s, a),
+                                   jax.vmap(lambda s_, a_: fn(p, s_, a_))(s, a),
+                                   rtol=1e-4, atol=1e-6)
+    # Jacobians (what the planner linearises) agree too.
+    jf = jax.jacfwd(dyn.predict, argnums=(1, 2))(f, s[0], a[0])
+    jp = jax.jacfwd(dyn.predict, argnums=(1, 2))(p, s[0], a[0])
+    for a_, b_ in zip(jf, jp):
+        np.testing.assert_allclose(a_, b_, rtol=1e-4, atol=1e-6)
 
 
 def test_init_update_predict_shapes_finite(data):

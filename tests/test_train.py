@@ -7,6 +7,7 @@ from __future__ import annotations
 import shutil
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -96,6 +97,21 @@ def test_hvat_writes_finite_confident_transitions(built):
     assert np.isfinite(conf).all() and (conf >= 0).all() and (conf <= 1).all()
     assert np.isfinite(np.asarray(hv.data.obs[0, :size])).all()
     assert float(np.asarray(m["hvat/rounds"]).sum()) > 0
+
+
+def test_per_seed_squeeze_equals_vmap():
+    # One seed runs unbatched (no size-1 batch axis); it must equal the vmap it replaces.
+    def fn(tree, scale):
+        return {"y": tree["a"] @ tree["b"] * scale}, jnp.sum(tree["a"])
+
+    key_a, key_b = jax.random.split(jax.random.key(0))
+    tree = {"a": jax.random.normal(key_a, (1, 3, 4)), "b": jax.random.normal(key_b, (1, 4, 2))}
+    got = step_lib._per_seed(fn, 1, in_axes=(0, None))(tree, 2.0)
+    want = jax.vmap(fn, in_axes=(0, None))(tree, 2.0)
+    assert jax.tree.structure(got) == jax.tree.structure(want)
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
+        assert a.shape == b.shape
+        np.testing.assert_allclose(a, b, rtol=1e-6)
 
 
 def test_bad_config_raises_before_compiling(monkeypatch):

@@ -2,7 +2,8 @@
 
 ``init`` / ``update`` train ES generator-discriminator pairs; ``predict`` (ensemble mean of
 ``s + Δs``), ``predict_members``, ``uncertainty`` (eq. 21) and ``confidence`` work on one
-example with ``state.params``; ``short_span_error`` / ``long_span_error`` (eqs. 31-33) on one
+example with ``state.params`` (or ``fold(state.params)``, the same model pre-folded for
+planning); ``short_span_error`` / ``long_span_error`` (eqs. 31-33) on one
 trajectory, ``short_span_errors`` / ``long_span_errors`` on a batch of trajectories.
 """
 
@@ -13,12 +14,13 @@ from dexjax.dynamics.gan import (DynamicsState, discriminator_loss, discriminato
                                  generator_loss, generator_objective, init, make_nets,
                                  make_optimizers, trace_count, update)
 from dexjax.dynamics.model import (DynamicsParams, Normalizer, confidence,
-                                   confidence_from_uncertainty, member_deltas, predict,
+                                   confidence_from_uncertainty, fold, member_deltas, predict,
                                    predict_members, uncertainty)
 
 __all__ = [
     "DynamicsParams", "DynamicsState", "Normalizer", "confidence", "confidence_from_uncertainty",
-    "discriminator_loss", "discriminator_objective", "generator_loss", "generator_objective",
+    "discriminator_loss", "discriminator_objective", "fold", "generator_loss",
+    "generator_objective",
     "init", "long_span_error", "long_span_error_fn", "long_span_errors", "long_span_rollout",
     "make_nets", "make_optimizers", "member_deltas", "predict", "predict_members",
     "short_span_error", "short_span_error_fn", "short_span_errors", "trace_count",

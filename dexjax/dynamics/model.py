@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from dexjax.nets import PolarNet
+from dexjax.nets import FoldedPolarNet, PolarNet, fold_polar_net
 
 Array = jax.Array
 
@@ -84,16 +84,37 @@ class DynamicsParams:
       norm: the shared ``Normalizer``.
       u_ref: ``[]`` reference uncertainty for ``confidence`` (running mean of the eq. 21
         uncertainty on training batches; 0 before the first update).
-      gen_def: the generator's ``PolarNet`` definition (static).
+      gen_def: the generator's ``PolarNet`` definition (static); a ``FoldedPolarNet`` after
+        ``fold`` (evaluation only).
       state_size, action_size: ``n`` and ``m`` (static).
     """
 
     gen: Any
     norm: Normalizer
     u_ref: Array
-    gen_def: PolarNet = struct.field(pytree_node=False)
+    gen_def: PolarNet | FoldedPolarNet = struct.field(pytree_node=False)
     state_size: int = struct.field(pytree_node=False)
     action_size: int = struct.field(pytree_node=False)
+
+
+def fold(params: DynamicsParams) -> DynamicsParams:
+    """The same model with every member's polar blocks pre-folded (``nets.fold_polar_net``):
+    ``predict`` / ``confidence`` / ... of the result equal those of ``params`` up to float
+    rounding, at ~1/C of the polar layers' cost a call (C = 16 channels), the fold paid once
+    here. For evaluation with fixed parameters (HVAT planning, MPC); train the unfolded
+    ``params``. Folding folded params returns them unchanged.
+    """
+    if isinstance(params.gen_def, FoldedPolarNet):
+        return params
+    nets = []
+
+    def one(g):
+        net, folded = fold_polar_net(params.gen_def, g)
+        nets.append(net)
+        return folded
+
+    gen = jax.vmap(one)(params.gen)
+    return params.replace(gen=gen, gen_def=nets[0])
 
 
 def normalise_input(norm: Normalizer, s: Array, a: Array) -> Array:

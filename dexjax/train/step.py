@@ -75,6 +75,23 @@ def make_agent(cfg: Config, obs_size: int, action_size: int) -> Agent:
                      "on-policy agents run through dexjax.train.onpolicy")
 
 
+def _per_seed(fn: Callable, num_seeds: int, in_axes: Any = 0) -> Callable:
+    """``jax.vmap(fn, in_axes)`` over the seed axis; for one seed, ``fn`` on the squeezed
+    arguments with the outputs given their seed axis back. Same result, but no size-1 batch
+    dimension on every matmul and ``while_loop`` of the step: on CPU, batched ``dot_general``s
+    and loops turned into ``select``s cost ~1.3x on the HVAT planning solve (measured)."""
+    if num_seeds > 1:
+        return jax.vmap(fn, in_axes=in_axes)
+
+    def one(*args):
+        axes = in_axes if isinstance(in_axes, tuple) else (in_axes,) * len(args)
+        args = [a if ax is None else jax.tree.map(lambda x: x[0], a)
+                for a, ax in zip(args, axes)]
+        return jax.tree.map(lambda x: x[None], fn(*args))
+
+    return one
+
+
 def _cond_or_zeros(pred: jax.Array, fn: Callable, *args):
     """``lax.cond(pred, fn, skip, *args)`` where ``fn(*args) -> (args[0]', metrics)`` and the
     skipped branch returns ``args[0]`` unchanged with zero metrics of the same structure."""
@@ -182,7 +199,7 @@ def make(cfg: Config, env) -> tuple[Callable, Callable]:
         goals = jax.vmap(env.sample_goal)(jax.random.split(k_goal, B))
         # On a device mesh the planning batch is split along the data axis (identity else).
         start, goals = sharding.constrain_batch((start, goals))
-        params = ss.dynamics.params
+        params = dyn.fold(ss.dynamics.params)  # polar layers pre-folded: C x fewer FLOPs
         pol_params = agent.policy_params(ss.agent)
 
         def policy_fn(pp, x, k, goal):
@@ -232,21 +249,21 @@ def make(cfg: Config, env) -> tuple[Callable, Callable]:
     def train_step(ts: TrainState):
         step = ts.step
         warm = step < warmup_train_steps
-        seeds, m_act = jax.vmap(act_seed, in_axes=(0, None))(ts.seeds, warm)
+        seeds, m_act = _per_seed(act_seed, S, in_axes=(0, None))(ts.seeds, warm)
         filled = (step + 1) * N >= min_fill
         learning = jnp.logical_and(~warm, filled)
         metrics = dict(m_act)
         if use_model:
             do_model = jnp.logical_and(learning, step % t.model_update_every == 0)
-            seeds, m_dyn = _cond_or_zeros(do_model, jax.vmap(model_seed), seeds)
+            seeds, m_dyn = _cond_or_zeros(do_model, _per_seed(model_seed, S), seeds)
             metrics.update({f"dynamics/{k}": v for k, v in m_dyn.items()})
             # Plan only once the model has had at least one round.
             do_plan = jnp.logical_and(learning, step % t.plan_every == 0)
             do_plan = jnp.logical_and(do_plan, seeds.dynamics.step.max() > 0)
-            seeds, m_plan = _cond_or_zeros(do_plan, jax.vmap(plan_seed), seeds)
+            seeds, m_plan = _cond_or_zeros(do_plan, _per_seed(plan_seed, S), seeds)
             metrics.update(m_plan)
             metrics["hvat/rounds"] = do_plan.astype(jnp.float32) * jnp.ones((S,))
-        seeds, m_agent = _cond_or_zeros(learning, jax.vmap(agent_seed), seeds)
+        seeds, m_agent = _cond_or_zeros(learning, _per_seed(agent_seed, S), seeds)
         metrics.update({f"agent/{k}": v for k, v in m_agent.items()})
         metrics["train/learning"] = learning.astype(jnp.float32) * jnp.ones((S,))
         return TrainState(step=step + 1, seeds=seeds), metrics
