@@ -85,14 +85,24 @@ METHODS: dict[str, dict] = {
     # states and half of every minibatch from the HVAT buffer (scaled from the budget's
     # settings in ``method_config``), to see whether more HVAT data changes the answer.
     "hvat_sac_dense": {"train.agent": "sac", "train.hvat": True},
+    # Not one of the paper's methods either: HVAT-SAC with the paper's dynamics model and
+    # planner (Tables 2-3: hidden 256, horizon 15, 20 iterations) where the budget shrinks
+    # them (cpu-small: 64, 10, 5), to see whether the shrunken model/planner explain a null
+    # result. Affordable on CPU since the polar layers are computed folded.
+    "hvat_sac_paper_planner": {"train.agent": "sac", "train.hvat": True},
 }
 DENSE = "hvat_sac_dense"
+PAPER_PLANNER = "hvat_sac_paper_planner"
+# Fields that PAPER_PLANNER takes from the paper's defaults instead of the budget.
+PAPER_PLANNER_FIELDS = ("dynamics.hidden_size", "dynamics.polar_channels", "planner.horizon",
+                        "planner.max_iterations")
 MAIN = ("hvat_sac", "sac", "ppo", "ddpg", "a2c", "pg")
 ABLATIONS = ("hvat_sac", "sac", "hvat_sac_no_gan", "hvat_sac_no_conf")
 LABELS = {"hvat_sac": "HVAT-SAC (ours)", "sac": "SAC", "ppo": "PPO", "ddpg": "DDPG",
           "a2c": "A2C", "pg": "PG", "hvat_sac_no_gan": "HVAT-SAC, GAN off (chi=0)",
           "hvat_sac_no_conf": "HVAT-SAC, confidence weighting off",
-          "hvat_sac_dense": "HVAT-SAC, 4x planning, 50% HVAT batches"}
+          "hvat_sac_dense": "HVAT-SAC, 4x planning, 50% HVAT batches",
+          "hvat_sac_paper_planner": "HVAT-SAC, paper-sized model and planner"}
 ABLATION_LABELS = {**LABELS, "sac": "HVAT off (plain SAC)"}
 
 
@@ -172,6 +182,9 @@ def method_config(method: str, task: str, budget: Budget, seeds: int, env_steps:
         pb = over.get("train.plan_batch", base.train.plan_batch)
         over.update({"train.plan_every": max(1, pe // 4), "train.plan_batch": 2 * pb,
                      "replay.hvat_fraction": 0.5})
+    if method == PAPER_PLANNER:
+        for field in PAPER_PLANNER_FIELDS:
+            over.pop(field, None)
     if on and chunk % over.get("ppo.rollout_length", 64):
         raise ValueError(f"chunk {chunk} is not a multiple of ppo.rollout_length")
     over.update({"env.task": task, "train.num_envs": envs, "train.chunk_length": chunk,

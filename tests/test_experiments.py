@@ -6,6 +6,7 @@ cache is pointed there too. Each script must leave its PNG, CSV and Markdown beh
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import sys
@@ -122,3 +123,26 @@ def test_report_verdict_from_ci_rows():
         ("sac", "0.25", (2, 2, 2)), ("sac", "0.5", (5, 3, 7))]]
     md = "\n".join(report.claims("reach", rows))
     assert "| sac | faster | tie |" in md
+
+
+def test_compare_variant_configs(tmp_path):
+    # The two non-paper HVAT-SAC variants change exactly what they say, relative to hvat_sac.
+    from experiments import compare as C
+
+    def cfg(method):
+        return C.method_config(method, "reach", C.DEFAULT, 2, 3200, 0, tmp_path)
+
+    base, dense, paper = cfg("hvat_sac"), cfg(C.DENSE), cfg(C.PAPER_PLANNER)
+    assert (base.dynamics.hidden_size, base.planner.horizon, base.planner.max_iterations) == \
+        (64, 10, 5)
+    default = dexjax.Config()
+    assert paper.dynamics == dataclasses.replace(base.dynamics,
+                                                 hidden_size=default.dynamics.hidden_size)
+    assert paper.dynamics.hidden_size == 256
+    assert (paper.planner.horizon, paper.planner.max_iterations) == (15, 20)
+    unnamed = lambda c: dataclasses.replace(c.train, run_name="")  # noqa: E731
+    assert unnamed(paper) == unnamed(base)
+    assert paper.sac == base.sac and paper.replay == base.replay
+    assert dense.train.plan_every == max(1, base.train.plan_every // 4)
+    assert dense.train.plan_batch == 2 * base.train.plan_batch
+    assert dense.replay.hvat_fraction == 0.5 and dense.planner == base.planner
