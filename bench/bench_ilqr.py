@@ -70,9 +70,14 @@ N, M, H1, H2, HOR, ITERS = 24, 4, 256, 256, 15, 20
 
 
 def mlp(p, x, u):
-    h = jnp.tanh(p["W0"] @ jnp.concatenate([x, u]) + p["b0"])
-    h = jnp.tanh(p["W1"] @ h + p["b1"])
-    return x + 0.1 * (p["W2"] @ h)
+    """``x + 0.1 MLP(x, u)`` in flax's row-vector convention (``h @ W``, ``W [in, out]``), as
+    dexjax's own models (``nn.Dense``, ``nets._Affine``) are written: under jacfwd + vmap the
+    dominant JVP matmul is then ``[H (n+m), 256] @ [256, 256]``, which XLA:CPU runs faster than
+    the ``[256, 256] @ [256, H (n+m)]`` of the ``W @ h`` form (session 5: 1.27x on a whole
+    B64 solve in one process; see the session-5 section of ``bench/README.md``)."""
+    h = jnp.tanh(jnp.concatenate([x, u]) @ p["W0"] + p["b0"])
+    h = jnp.tanh(h @ p["W1"] + p["b1"])
+    return x + 0.1 * (h @ p["W2"])
 
 
 def cost(goal, x, u, t):
@@ -82,7 +87,9 @@ def cost(goal, x, u, t):
 
 def _params(key):
     ks = jax.random.split(key, 3)
-    g = lambda k, o, i: jax.random.normal(k, (o, i)) / np.sqrt(i)  # noqa: E731
+    # Drawn as [out, in] (the draws of the earlier W @ h form, so costs stay comparable) and
+    # stored transposed, [in, out].
+    g = lambda k, o, i: (jax.random.normal(k, (o, i)) / np.sqrt(i)).T  # noqa: E731
     return {"W0": g(ks[0], H1, N + M), "b0": jnp.zeros(H1), "W1": g(ks[1], H2, H1),
             "b1": jnp.zeros(H2), "W2": g(ks[2], N, H2)}
 
