@@ -9,6 +9,7 @@ problems and extrapolated to the batch.
 FLOP count per problem (only useful work, from the solver's own counters in ``info``):
   F      = 2 (d_in h1 + h1 h2 + h2 n)                 one MLP step, d_in = n + m
   lin    = H (1 + n + m) F                            jacfwd: primal + (n+m) JVPs per step
+         = H (1 + n) F                                jacrev: primal + n VJPs (CPU default)
   bwd    = H (4 n^3 + 6 n^2 m + 4 n m^2 + m^3/3)      Q_xx, Q_uu, Q_ux, Cholesky, V update
   roll   = H (F + 2 m n)                              closed-loop rollout (MLP + feedback)
   total  = roll (initial) + iterations * lin + backward_passes * bwd + rollouts * roll
@@ -64,7 +65,7 @@ import numpy as np
 from bench.common import row, time_fn
 from dexjax import planner
 from dexjax.config import PlannerConfig
-from dexjax.planner import costs
+from dexjax.planner import costs, lqr
 
 N, M, H1, H2, HOR, ITERS = 24, 4, 256, 256, 15, 20
 
@@ -94,9 +95,10 @@ def _params(key):
             "b1": jnp.zeros(H2), "W2": g(ks[2], N, H2)}
 
 
-def _flops(iters, passes, rollouts):
+def _flops(iters, passes, rollouts, jacobian: str = "forward"):
     F = 2 * ((N + M) * H1 + H1 * H2 + H2 * N)
-    lin = HOR * (1 + N + M) * F
+    # jacfwd: primal + (n + m) JVPs a step; jacrev: primal + n VJPs (each the same matmuls).
+    lin = HOR * (1 + N + (M if jacobian == "forward" else 0)) * F
     bwd = HOR * (4 * N**3 + 6 * N**2 * M + 4 * N * M**2 + M**3 / 3)
     roll = HOR * (F + 2 * M * N)
     return roll + iters * lin + passes * bwd + rollouts * roll
@@ -202,8 +204,9 @@ def _run_batch(batch: int, quick: bool) -> list[dict]:
             lambda x0, U, g: planner.ilqr(mlp, cost, x0, U, cfg, p, g), mode))
         t = time_fn(lambda: solve(X0, U0, G), warmup=1, repeats=2 if quick else 3)
         _, _, info = solve(X0, U0, G)
+        jac = lqr.resolve_jacobian(cfg.jacobian, lambda x, u: mlp(p, x, u), X0[0], U0[0, 0])
         fl = float(np.sum(_flops(np.asarray(info.iterations), np.asarray(info.num_backward_passes),
-                                 np.asarray(info.num_rollouts))))
+                                 np.asarray(info.num_rollouts), jac)))
         gflops = fl / t["median_s"] / 1e9
         name = f"ilqr_{ls}" + ("_lax_map" if mode == "map" else "")
         rows.append(row(name, size, t["median_s"], batch / t["median_s"], "problems/s",
@@ -215,7 +218,7 @@ def _run_batch(batch: int, quick: bool) -> list[dict]:
                         ours_mean_cost_first=float(jnp.mean(info.cost_final[:n_ref])),
                         mean_iterations=float(jnp.mean(info.iterations)),
                         mean_rollouts=float(jnp.mean(info.num_rollouts)),
-                        linearize_chunk=chunk,
+                        linearize_chunk=chunk, jacobian=jac,
                         gflops=gflops, matmul_gflops=peak, fraction_of_matmul=gflops / peak,
                         batch=batch))
     return rows

@@ -34,6 +34,7 @@ from bench.common import time_fn
 from dexjax import planner
 from dexjax.config import PlannerConfig
 from dexjax.planner.ilqr import _closed_loop, _search_parallel
+from dexjax.planner import lqr
 
 
 def _precision(p: str | None):
@@ -93,11 +94,12 @@ def solve_row(X0, U0, G, p, *, chunk: int, precision: str | None, iters: int = I
         solve = jax.jit(jax.vmap(lambda x0, U, g: planner.ilqr(f, cost, x0, U, cfg, p, g)))
         t = time_fn(lambda: solve(X0, U0, G), warmup=1, repeats=3)
         _, _, info = solve(X0, U0, G)
+    jac = lqr.resolve_jacobian(cfg.jacobian, lambda x, u: f(p, x, u), X0[0], U0[0, 0])
     fl = float(np.sum(_flops(np.asarray(info.iterations), np.asarray(info.num_backward_passes),
-                             np.asarray(info.num_rollouts))))
+                             np.asarray(info.num_rollouts), jac)))
     return {"piece": "solve", "linearize_chunk": chunk, "precision": precision or "default",
             "model_precision": model_precision or "same", "scan_unroll": unroll,
-            "max_iterations": iters, **t, "gflops": fl / t["median_s"] / 1e9,
+            "max_iterations": iters, "jacobian": jac, **t, "gflops": fl / t["median_s"] / 1e9,
             "final_mean_cost": float(jnp.mean(info.cost_final)),
             "initial_mean_cost": float(jnp.mean(info.cost_initial)),
             "mean_iterations": float(jnp.mean(info.iterations)),

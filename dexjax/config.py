@@ -116,6 +116,12 @@ class PlannerConfig:
     fastest for one problem at a time (``batch_mode="map"``, the CPU default: 1.2x over 5 at
     B16, bench_ilqr); under a large ``vmap`` on CPU, 5 keeps the JVP activations in cache
     (1.3x over 0 at B64)."""
+    jacobian: str = "auto"
+    """How the dynamics Jacobians ``[f_x f_u]`` are formed: ``"forward"`` (``jax.jacfwd``,
+    ``n + m`` JVPs a step), ``"reverse"`` (``jax.jacrev``, ``n`` VJPs a step) or ``"auto"``
+    (reverse on CPU, where it measured 1.26x faster on the bench MLP's Jacobians, when the
+    dynamics can be reverse-differentiated, e.g. not MJX's physics step; forward on other
+    backends, where it has not been measured). Same values to rounding."""
     scan_unroll: int = 1
     """``lax.scan`` unroll factor of the rollouts and the Riccati pass (1 = a loop; the horizon
     = straight-line code). No effect on CPU (measured B16: 0.272 vs 0.274 s, 3x the compile
@@ -383,6 +389,7 @@ class Config:
         _nonnegative("planner.line_search_chunk", p.line_search_chunk)
         _nonnegative("planner.linearize_chunk", p.linearize_chunk)
         _positive_int("planner.scan_unroll", p.scan_unroll)
+        _choice("planner.jacobian", p.jacobian, ("auto", "forward", "reverse"))
         _choice("planner.batch_mode", p.batch_mode, ("auto", "vmap", "map"))
         _choice("planner.regularization", p.regularization, ("state", "control"))
         _nonnegative("planner.tolerance", p.tolerance)

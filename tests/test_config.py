@@ -34,6 +34,7 @@ def test_frozen():
     ({"dynamics.learning_rate": 0.0}, "dynamics.learning_rate"),
     ({"planner.horizon": 0}, "planner.horizon"),
     ({"planner.scan_unroll": 0}, "planner.scan_unroll"),
+    ({"planner.jacobian": "central"}, "planner.jacobian"),
     ({"replay.hvat_fraction": 1.5}, "replay.hvat_fraction"),
     ({"replay.hvat_fraction": -0.1}, "replay.hvat_fraction"),
     ({"env.task": "juggle"}, "env.task"),

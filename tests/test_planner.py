@@ -334,10 +334,11 @@ def test_chunked_sequential_search_equals_one_at_a_time(x64, chunk):
 
 
 @pytest.mark.parametrize("over", [{"scan_unroll": 10}, {"scan_unroll": 3},
-                                  {"linearize_chunk": 4}])
+                                  {"linearize_chunk": 4}, {"jacobian": "forward"},
+                                  {"jacobian": "reverse"}])
 def test_unroll_and_linearize_chunk_do_not_change_the_solve(x64, over):
-    """``scan_unroll`` and ``linearize_chunk`` are speed settings only: the whole batched solve
-    (iterations, backward passes, controls, costs) equals the default one."""
+    """``scan_unroll``, ``linearize_chunk`` and ``jacobian`` are speed settings only: the whole
+    batched solve (iterations, backward passes, controls, costs) equals the default one."""
     kp, kx, ku, kg = jax.random.split(jax.random.PRNGKey(7), 4)
     params = _mlp_params(kp)
     X0 = jax.random.normal(kx, (4, N_NL))
@@ -351,6 +352,49 @@ def test_unroll_and_linearize_chunk_do_not_change_the_solve(x64, over):
     np.testing.assert_array_equal(ic.iterations, ir.iterations)
     np.testing.assert_array_equal(ic.num_backward_passes, ir.num_backward_passes)
     assert np.all(np.asarray(ic.cost_final) < np.asarray(ic.cost_initial))
+
+
+def _dynamic_loop(p, x, u):
+    """A differentiable step whose ``while_loop`` (trip count from the data) jacrev rejects."""
+    n = jnp.minimum(jnp.floor(jnp.abs(x[0])).astype(jnp.int32), 3)
+    y = jax.lax.fori_loop(0, n, lambda i, y: 0.9 * y, x)
+    return y + jnp.tanh(jnp.concatenate([u, u])[: x.shape[0]])
+
+
+def test_jacobian_modes_agree_and_auto_falls_back(x64):
+    """``linearize``'s forward and reverse Jacobians agree (finite differences as the oracle
+    for one entry); ``"auto"`` is reverse for a reverse-differentiable model on CPU and
+    forward for one jacrev cannot trace (a data-dependent loop, as in MJX's physics step)."""
+    from dexjax.planner import lqr
+
+    kp, kx, ku, kg = jax.random.split(jax.random.PRNGKey(3), 4)
+    params = _mlp_params(kp)
+    X = jax.random.normal(kx, (7, N_NL))
+    U = jax.random.normal(ku, (6, M_NL))
+    goal = jax.random.normal(kg, (N_NL,))
+    lf = planner.linearize(mlp_dynamics, goal_cost, params, goal, X, U, jacobian="forward")
+    lr = planner.linearize(mlp_dynamics, goal_cost, params, goal, X, U, jacobian="reverse")
+    np.testing.assert_allclose(lr.fx, lf.fx, atol=1e-12)
+    np.testing.assert_allclose(lr.fu, lf.fu, atol=1e-12)
+    eps, e0 = 1e-6, jnp.zeros(M_NL).at[0].set(1.0)
+    f2 = lambda u: mlp_dynamics(params, X[2], u)  # noqa: E731
+    fd = (f2(U[2] + eps * e0) - f2(U[2] - eps * e0)) / (2 * eps)
+    np.testing.assert_allclose(lr.fu[2][:, 0], fd, rtol=1e-6, atol=1e-8)
+
+    f_mlp = lambda x, u: mlp_dynamics(params, x, u)  # noqa: E731
+    f_loop = lambda x, u: _dynamic_loop(None, x, u)  # noqa: E731
+    expect = "reverse" if jax.default_backend() == "cpu" else "forward"
+    assert lqr.resolve_jacobian("auto", f_mlp, X[0], U[0]) == expect
+    assert lqr.resolve_jacobian("auto", f_loop, X[0], U[0]) == "forward"
+    assert lqr.resolve_jacobian("reverse", f_loop, X[0], U[0]) == "reverse"
+    with pytest.raises(ValueError, match="jacobian"):
+        lqr.resolve_jacobian("central")
+    Xl = jnp.concatenate([2.5 * jnp.ones((7, 1)), X[:, 1:]], axis=1)
+    la = planner.linearize(_dynamic_loop, goal_cost, None, goal, Xl, U, jacobian="auto")
+    lfl = planner.linearize(_dynamic_loop, goal_cost, None, goal, Xl, U, jacobian="forward")
+    np.testing.assert_allclose(la.fx, lfl.fx)
+    with pytest.raises(ValueError, match="while_loop|fori_loop"):
+        planner.linearize(_dynamic_loop, goal_cost, None, goal, Xl, U, jacobian="reverse")
 
 
 def test_unrolled_cholesky_matches_lapack(x64):

@@ -50,10 +50,31 @@ class BackwardResult(NamedTuple):
     ok: jax.Array  # bool: every Q_uu was positive definite (finite Cholesky factor)
 
 
+def resolve_jacobian(jacobian: str, f: Callable | None = None, x=None, u=None) -> str:
+    """The Jacobian mode ``linearize`` uses for ``f(x, u)``.
+
+    ``"auto"`` is ``"reverse"`` on the CPU backend when ``f`` can be reverse-differentiated
+    (checked abstractly with ``jax.eval_shape``, at trace time: MJX's physics step, for one,
+    holds a ``while_loop`` that ``jacrev`` rejects) and ``"forward"`` otherwise.
+    """
+    if jacobian not in ("auto", "forward", "reverse"):
+        raise ValueError(f"jacobian must be 'auto', 'forward' or 'reverse', got {jacobian!r}")
+    if jacobian != "auto":
+        return jacobian
+    if jax.default_backend() != "cpu" or f is None:
+        return "forward"
+    try:
+        jax.eval_shape(jax.jacrev(f, argnums=(0, 1)), x, u)
+    except Exception:  # noqa: BLE001 - any reason jacrev cannot trace f means: use jacfwd
+        return "forward"
+    return "reverse"
+
+
 def linearize(dynamics_fn: DynamicsFn, cost_fn: CostFn, dyn_params, cost_params,
               X: jax.Array, U: jax.Array, second_order: bool = False,
-              chunk: int = 0) -> Linearization:
-    """Jacobians of the dynamics (``jax.jacfwd``) and cost gradients / Hessians (autodiff).
+              chunk: int = 0, jacobian: str = "forward") -> Linearization:
+    """Jacobians of the dynamics (``jax.jacfwd`` or ``jax.jacrev``) and cost gradients /
+    Hessians (autodiff).
 
     All ``H`` steps are linearised in one ``vmap``; the cost is differentiated jointly in
     ``(x, u)`` at ``t = 0..H`` with ``u = 0`` at the terminal step ``t = H``.
@@ -64,6 +85,8 @@ def linearize(dynamics_fn: DynamicsFn, cost_fn: CostFn, dyn_params, cost_params,
         ``batch_size``); 0 means all ``H``. Under a large vmap, all ``H`` at once makes the
         JVP activations ``[B H (n+m), hidden]`` overflow the CPU caches (measured, B = 64:
         68 ms all at once, 39-43 ms in chunks of 3-5 steps).
+      jacobian: ``"forward"`` (``n + m`` JVPs a step), ``"reverse"`` (``n`` VJPs a step) or
+        ``"auto"`` (see :func:`resolve_jacobian`; ``PlannerConfig.jacobian``).
     """
     H, m = U.shape
     n = X.shape[-1]
@@ -71,7 +94,8 @@ def linearize(dynamics_fn: DynamicsFn, cost_fn: CostFn, dyn_params, cost_params,
     def f(x, u):
         return dynamics_fn(dyn_params, x, u)
 
-    jac = jax.jacfwd(f, argnums=(0, 1))
+    mode = resolve_jacobian(jacobian, f, X[0], U[0])
+    jac = {"forward": jax.jacfwd, "reverse": jax.jacrev}[mode](f, argnums=(0, 1))
     if 0 < chunk < H:
         fx, fu = lax.map(lambda xu: jac(*xu), (X[:-1], U), batch_size=chunk)
     else:
