@@ -15,6 +15,7 @@ Each variant's compile time is printed on its own (AOT ``lower().compile()``);
 
 from __future__ import annotations
 
+import json
 import os
 import sys
 import time
@@ -86,6 +87,10 @@ def run(quick: bool) -> list[dict]:
                 "hvat-model": {"train.hvat": True, "train.plan_every": 10**9},
                 "hvat": {"train.hvat": True},
             }
+            # BENCH_TRAIN_OVERRIDES='{"planner.scan_unroll": 15}' (JSON) applies to every variant.
+            extra = json.loads(os.environ.get("BENCH_TRAIN_OVERRIDES", "{}"))
+            common.update(extra)
+            tag = {"overrides": extra} if extra else {}
             # BENCH_TRAIN_VARIANTS=hvat (comma list) times a subset, e.g. on a short GPU lease.
             keep = os.environ.get("BENCH_TRAIN_VARIANTS")
             if keep:
@@ -99,7 +104,7 @@ def run(quick: bool) -> list[dict]:
                       f"{res[name][1]:.1f} env steps/s", file=sys.stderr, flush=True)
             if set(res) != set(("act", "plain", "hvat-model", "hvat")):
                 rows += [row(f"train step {k} ({task})", f"{n} envs x {chunk}", v[0], v[1],
-                             "env steps/s", batch=n) for k, v in res.items()]
+                             "env steps/s", batch=n, **tag) for k, v in res.items()]
                 continue
             split = {
                 "act_s": res["act"][0],
@@ -112,7 +117,7 @@ def run(quick: bool) -> list[dict]:
                     ("act only (env+store)", res["act"][1])
                 rows.append(row(f"train step {name} ({task})", f"{n} envs x {chunk}",
                                 res[name][0], res[name][1], "env steps/s", peer[0], peer[1],
-                                batch=n, **(split if name == "hvat" else {})))
+                                batch=n, **tag, **(split if name == "hvat" else {})))
     return rows
 
 
