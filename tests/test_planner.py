@@ -372,8 +372,9 @@ def test_jacobian_modes_agree_and_auto_falls_back(x64):
     X = jax.random.normal(kx, (7, N_NL))
     U = jax.random.normal(ku, (6, M_NL))
     goal = jax.random.normal(kg, (N_NL,))
-    lf = planner.linearize(mlp_dynamics, goal_cost, params, goal, X, U, jacobian="forward")
-    lr = planner.linearize(mlp_dynamics, goal_cost, params, goal, X, U, jacobian="reverse")
+    lin = jax.jit(planner.linearize, static_argnums=(0, 1), static_argnames=("jacobian",))
+    lf = lin(mlp_dynamics, goal_cost, params, goal, X, U, jacobian="forward")
+    lr = lin(mlp_dynamics, goal_cost, params, goal, X, U, jacobian="reverse")
     np.testing.assert_allclose(lr.fx, lf.fx, atol=1e-12)
     np.testing.assert_allclose(lr.fu, lf.fu, atol=1e-12)
     eps, e0 = 1e-6, jnp.zeros(M_NL).at[0].set(1.0)
@@ -390,11 +391,11 @@ def test_jacobian_modes_agree_and_auto_falls_back(x64):
     with pytest.raises(ValueError, match="jacobian"):
         lqr.resolve_jacobian("central")
     Xl = jnp.concatenate([2.5 * jnp.ones((7, 1)), X[:, 1:]], axis=1)
-    la = planner.linearize(_dynamic_loop, goal_cost, None, goal, Xl, U, jacobian="auto")
-    lfl = planner.linearize(_dynamic_loop, goal_cost, None, goal, Xl, U, jacobian="forward")
+    la = lin(_dynamic_loop, goal_cost, None, goal, Xl, U, jacobian="auto")
+    lfl = lin(_dynamic_loop, goal_cost, None, goal, Xl, U, jacobian="forward")
     np.testing.assert_allclose(la.fx, lfl.fx)
     with pytest.raises(ValueError, match="while_loop|fori_loop"):
-        planner.linearize(_dynamic_loop, goal_cost, None, goal, Xl, U, jacobian="reverse")
+        lin(_dynamic_loop, goal_cost, None, goal, Xl, U, jacobian="reverse")
 
 
 def test_unrolled_cholesky_matches_lapack(x64):
