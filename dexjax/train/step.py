@@ -103,6 +103,40 @@ def _cond_or_zeros(pred: jax.Array, fn: Callable, *args):
     return jax.lax.cond(pred, fn, skip, *args)
 
 
+def make_hvat_solver(cfg: Config, env, agent: Agent) -> Callable:
+    """The batched HVAT planning solve of one round (step 4 of the module doc).
+
+    Returns ``solve_batch(dyn_params, policy_params, s0, goals, key) -> (X, U, info)``:
+    for each of the ``B`` start states ``s0 [B, n]`` and goals ``goals [B, g]``, an initial
+    trajectory from the policy rolled out in the ensemble-mean model (``dyn_params``, folded
+    or not), then the adaptive iLQR (``cfg.planner``) on the cost ``env.cost(x, u, goal)``;
+    ``X [B, H+1, n]``, ``U [B, H, m]`` clipped to [-1, 1], ``info`` an ``ILQRInfo`` of
+    ``[B]`` arrays. Batched by ``planner.batch_solver(cfg.planner.batch_mode)``. Pure; also
+    what ``bench/profile_plan.py`` times on its own.
+    """
+    H = cfg.planner.horizon
+
+    def hvat_cost(goal, x, u, t_):
+        return env.cost(x, u, goal)
+
+    def policy_fn(pp, x, k, goal):
+        return agent.policy_apply(pp, env.obs(x, goal), k, False)
+
+    def solve_batch(params, pol_params, s0, goals, key):
+        def solve(x0, goal, k):
+            _, U0 = planner.policy_rollout(dyn.predict, params,
+                                           lambda pp, x, kk: policy_fn(pp, x, kk, goal),
+                                           pol_params, x0, H, k)
+            X, U, info = planner.ilqr(dyn.predict, hvat_cost, x0, U0, cfg.planner,
+                                      dyn_params=params, cost_params=goal)
+            return X, jnp.clip(U, -1.0, 1.0), info
+
+        return planner.batch_solver(solve, cfg.planner.batch_mode)(
+            s0, goals, jax.random.split(key, s0.shape[0]))
+
+    return solve_batch
+
+
 def make(cfg: Config, env) -> tuple[Callable, Callable]:
     """Returns ``(init, train_step)`` for ``cfg`` on the auto-reset ``env`` (see module doc)."""
     t, S, N = cfg.train, cfg.train.num_seeds, cfg.train.num_envs
@@ -189,8 +223,7 @@ def make(cfg: Config, env) -> tuple[Callable, Callable]:
         return ss.replace(dynamics=d, key=key), metrics
 
     # ------------------------------------------------------------------ 4. HVAT planning
-    def hvat_cost(goal, x, u, t_):
-        return env.cost(x, u, goal)
+    solve_batch = make_hvat_solver(cfg, env, agent)
 
     def plan_seed(ss: SeedState):
         key, k_start, k_goal, k_pol = jax.random.split(ss.key, 4)
@@ -200,21 +233,7 @@ def make(cfg: Config, env) -> tuple[Callable, Callable]:
         # On a device mesh the planning batch is split along the data axis (identity else).
         start, goals = sharding.constrain_batch((start, goals))
         params = dyn.fold(ss.dynamics.params)  # polar layers pre-folded: C x fewer FLOPs
-        pol_params = agent.policy_params(ss.agent)
-
-        def policy_fn(pp, x, k, goal):
-            return agent.policy_apply(pp, env.obs(x, goal), k, False)
-
-        def solve(x0, goal, k):
-            _, U0 = planner.policy_rollout(dyn.predict, params,
-                                           lambda pp, x, kk: policy_fn(pp, x, kk, goal),
-                                           pol_params, x0, H, k)
-            X, U, info = planner.ilqr(dyn.predict, hvat_cost, x0, U0, cfg.planner,
-                                      dyn_params=params, cost_params=goal)
-            return X, jnp.clip(U, -1.0, 1.0), info
-
-        X, U, info = planner.batch_solver(solve, cfg.planner.batch_mode)(
-            start.s, goals, jax.random.split(k_pol, B))
+        X, U, info = solve_batch(params, agent.policy_params(ss.agent), start.s, goals, k_pol)
         # Re-roll the clipped plan in the model, so stored (s, a, s') are consistent.
         X = jax.vmap(lambda x0, u: planner.rollout(dyn.predict, params, x0, u))(X[:, 0], U)
         s, s_next = X[:, :-1], X[:, 1:]
