@@ -126,8 +126,21 @@ VARIANTS = {
     "seq1024": {"planner.line_search": "sequential", "train.plan_batch": 1024},
     "par256u15": {"planner.line_search": "parallel", "train.plan_batch": 256,
                   "planner.scan_unroll": 15},
+    "par256rev": {"planner.line_search": "parallel", "train.plan_batch": 256,
+                  "planner.jacobian": "reverse"},
+    "par256tf32": {"planner.line_search": "parallel", "train.plan_batch": 256,
+                   "planner.jacobian_precision": "tensorfloat32"},
+    "par256bf16": {"planner.line_search": "parallel", "train.plan_batch": 256,
+                   "planner.jacobian_precision": "bfloat16"},
+    "seq256tf32": {"planner.line_search": "sequential", "train.plan_batch": 256,
+                   "planner.jacobian_precision": "tensorfloat32"},
+    "par1024tf32": {"planner.line_search": "parallel", "train.plan_batch": 1024,
+                    "planner.jacobian_precision": "tensorfloat32"},
     "cpu8": {"planner.line_search": "sequential", "train.plan_batch": 8,
              "planner.max_iterations": 3},  # a CPU smoke size
+    "cpu8rev": {"planner.line_search": "sequential", "train.plan_batch": 8,
+                "planner.max_iterations": 3, "planner.jacobian": "forward",
+                "planner.jacobian_precision": "highest"},
     "seq256i5": {"planner.line_search": "sequential", "train.plan_batch": 256,
                  "planner.max_iterations": 5},
 }
@@ -162,7 +175,7 @@ def run(state_path: str, out: str, variants: list[str], trace: bool, tag: str) -
         rows.append(r)
         print(json.dumps(r), flush=True)
 
-    solvers = {}
+    solvers, finals = {}, {}
     for name in variants:
         over = VARIANTS[name]
         cfg = base.replace(**over)
@@ -179,8 +192,19 @@ def run(state_path: str, out: str, variants: list[str], trace: bool, tag: str) -
         compile_s = time.perf_counter() - t0
         t = time_fn(lambda: compiled(*args), warmup=1, repeats=5)
         _, _, info = compiled(*args)
+        final = np.asarray(info.cost_final)
+        finals[name] = final
+        # Against the same variant at default settings (name without its suffix), if run:
+        # the relative change of each problem's final cost (quality of the rougher setting).
+        ref = next((finals[k] for k in finals if k != name and name.startswith(k)
+                    and finals[k].shape == final.shape), None)
+        cmp = {}
+        if ref is not None:
+            rel = (final - ref) / np.maximum(np.abs(ref), 1e-12)
+            cmp = {"median_rel_final_cost_vs_base": float(np.median(rel)),
+                   "p95_abs_rel_final_cost_vs_base": float(np.percentile(np.abs(rel), 95))}
         emit({"variant": name, "overrides": over, "batch": B, "compile_s": compile_s, **t,
-              "problems_per_s": B / t["median_s"], **_stats(info)})
+              "problems_per_s": B / t["median_s"], **_stats(info), **cmp})
         solvers[name] = (compiled, args)
     if trace and solvers:
         name = next(iter(solvers))

@@ -122,6 +122,13 @@ class PlannerConfig:
     (reverse on CPU, where it measured 1.26x faster on the bench MLP's Jacobians, when the
     dynamics can be reverse-differentiated, e.g. not MJX's physics step; forward on other
     backends, where it has not been measured). Same values to rounding."""
+    jacobian_precision: str = "default"
+    """Matmul precision of the dynamics Jacobians only (``jax.default_matmul_precision``):
+    ``"default"`` (the backend's), ``"highest"`` (full fp32), ``"tensorfloat32"`` or
+    ``"bfloat16"``. Rollouts, costs and the Riccati pass keep the default, so a step is still
+    accepted only when the cost at working precision decreases: a rougher Jacobian can change
+    the search direction, never accept an increase. No effect on CPU; on a GPU the
+    linearisation is most of a solve's FLOPs (``bench/profile_plan.py``)."""
     scan_unroll: int = 1
     """``lax.scan`` unroll factor of the rollouts and the Riccati pass (1 = a loop; the horizon
     = straight-line code). No effect on CPU (measured B16: 0.272 vs 0.274 s, 3x the compile
@@ -390,6 +397,8 @@ class Config:
         _nonnegative("planner.linearize_chunk", p.linearize_chunk)
         _positive_int("planner.scan_unroll", p.scan_unroll)
         _choice("planner.jacobian", p.jacobian, ("auto", "forward", "reverse"))
+        _choice("planner.jacobian_precision", p.jacobian_precision,
+                ("default", "highest", "tensorfloat32", "bfloat16"))
         _choice("planner.batch_mode", p.batch_mode, ("auto", "vmap", "map"))
         _choice("planner.regularization", p.regularization, ("state", "control"))
         _nonnegative("planner.tolerance", p.tolerance)

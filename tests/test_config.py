@@ -35,6 +35,7 @@ def test_frozen():
     ({"planner.horizon": 0}, "planner.horizon"),
     ({"planner.scan_unroll": 0}, "planner.scan_unroll"),
     ({"planner.jacobian": "central"}, "planner.jacobian"),
+    ({"planner.jacobian_precision": "fp16"}, "planner.jacobian_precision"),
     ({"replay.hvat_fraction": 1.5}, "replay.hvat_fraction"),
     ({"replay.hvat_fraction": -0.1}, "replay.hvat_fraction"),
     ({"env.task": "juggle"}, "env.task"),

@@ -398,6 +398,33 @@ def test_jacobian_modes_agree_and_auto_falls_back(x64):
         lin(_dynamic_loop, goal_cost, None, goal, Xl, U, jacobian="reverse")
 
 
+def test_jacobian_precision_reaches_the_jacobian_dots():
+    """``precision`` sets the matmul precision of the dynamics-Jacobian dots (and only those:
+    checked on its jaxpr), and at fp32 the values do not change on CPU."""
+    import re
+
+    kp, kx, ku, kg = jax.random.split(jax.random.PRNGKey(4), 4)
+    params = _mlp_params(kp)
+    X, U = jax.random.normal(kx, (5, N_NL)), jax.random.normal(ku, (4, M_NL))
+    goal = jax.random.normal(kg, (N_NL,))
+
+    def jaxpr(precision):
+        return str(jax.make_jaxpr(lambda X, U: planner.linearize(
+            mlp_dynamics, goal_cost, params, goal, X, U, jacobian="forward",
+            precision=precision))(X, U))
+
+    assert "Precision.HIGHEST" not in jaxpr("default")
+    hi = jaxpr("highest")
+    # goal_cost has no matmul, so every dot of the linearisation is a Jacobian dot.
+    n_dots = hi.count("dot_general[")
+    assert n_dots > 0 and len(re.findall(r"precision=\(Precision\.HIGHEST", hi)) == n_dots
+    base = planner.linearize(mlp_dynamics, goal_cost, params, goal, X, U, jacobian="forward")
+    high = planner.linearize(mlp_dynamics, goal_cost, params, goal, X, U, jacobian="forward",
+                             precision="highest")
+    np.testing.assert_allclose(high.fx, base.fx, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(high.lxx, base.lxx)
+
+
 def test_unrolled_cholesky_matches_lapack(x64):
     from dexjax.planner import lqr
 

@@ -325,7 +325,7 @@ def ilqr(dynamics_fn: DynamicsFn, cost_fn: CostFn, x0: jax.Array, U0: jax.Array,
     def outer_body(c: _OuterCarry):
         lin = linearize(dynamics_fn, cost_fn, dyn_params, cost_params, c.X, c.U,
                         second_order=cfg.second_order, chunk=cfg.linearize_chunk,
-                        jacobian=cfg.jacobian)
+                        jacobian=cfg.jacobian, precision=cfg.jacobian_precision)
         s = inner(c, lin, outer_cond(c))
         acc = s.trial.found
         rel = (c.cost - s.trial.cost) / jnp.maximum(jnp.abs(c.cost), jnp.finfo(dtype).tiny)

@@ -72,7 +72,8 @@ def resolve_jacobian(jacobian: str, f: Callable | None = None, x=None, u=None) -
 
 def linearize(dynamics_fn: DynamicsFn, cost_fn: CostFn, dyn_params, cost_params,
               X: jax.Array, U: jax.Array, second_order: bool = False,
-              chunk: int = 0, jacobian: str = "forward") -> Linearization:
+              chunk: int = 0, jacobian: str = "forward",
+              precision: str = "default") -> Linearization:
     """Jacobians of the dynamics (``jax.jacfwd`` or ``jax.jacrev``) and cost gradients /
     Hessians (autodiff).
 
@@ -87,6 +88,8 @@ def linearize(dynamics_fn: DynamicsFn, cost_fn: CostFn, dyn_params, cost_params,
         68 ms all at once, 39-43 ms in chunks of 3-5 steps).
       jacobian: ``"forward"`` (``n + m`` JVPs a step), ``"reverse"`` (``n`` VJPs a step) or
         ``"auto"`` (see :func:`resolve_jacobian`; ``PlannerConfig.jacobian``).
+      precision: matmul precision of the dynamics Jacobians (``"default"`` leaves the
+        backend's; ``PlannerConfig.jacobian_precision``); the cost derivatives keep the default.
     """
     H, m = U.shape
     n = X.shape[-1]
@@ -95,7 +98,13 @@ def linearize(dynamics_fn: DynamicsFn, cost_fn: CostFn, dyn_params, cost_params,
         return dynamics_fn(dyn_params, x, u)
 
     mode = resolve_jacobian(jacobian, f, X[0], U[0])
-    jac = {"forward": jax.jacfwd, "reverse": jax.jacrev}[mode](f, argnums=(0, 1))
+    jac_raw = {"forward": jax.jacfwd, "reverse": jax.jacrev}[mode](f, argnums=(0, 1))
+    if precision == "default":
+        jac = jac_raw
+    else:
+        def jac(x, u):
+            with jax.default_matmul_precision(precision):  # read when the dots are traced
+                return jac_raw(x, u)
     if 0 < chunk < H:
         fx, fu = lax.map(lambda xu: jac(*xu), (X[:-1], U), batch_size=chunk)
     else:
