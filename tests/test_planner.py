@@ -399,8 +399,8 @@ def test_jacobian_modes_agree_and_auto_falls_back(x64):
 
 
 def test_jacobian_precision_reaches_the_jacobian_dots():
-    """``precision`` sets the matmul precision of the dynamics-Jacobian dots (and only those:
-    checked on its jaxpr), and at fp32 the values do not change on CPU."""
+    """``precision`` sets the matmul precision of every dynamics-Jacobian dot (checked on the
+    jaxpr; ``"default"`` sets none), and at fp32 the values do not change on CPU."""
     import re
 
     kp, kx, ku, kg = jax.random.split(jax.random.PRNGKey(4), 4)
