@@ -130,6 +130,8 @@ VARIANTS = {
                   "planner.jacobian": "reverse"},
     "par256tf32": {"planner.line_search": "parallel", "train.plan_batch": 256,
                    "planner.jacobian_precision": "tensorfloat32"},
+    "par256hi": {"planner.line_search": "parallel", "train.plan_batch": 256,
+                 "planner.jacobian_precision": "highest"},
     "par256bf16": {"planner.line_search": "parallel", "train.plan_batch": 256,
                    "planner.jacobian_precision": "bfloat16"},
     "seq256tf32": {"planner.line_search": "sequential", "train.plan_batch": 256,
@@ -156,7 +158,37 @@ def _stats(info) -> dict:
     return d
 
 
-def run(state_path: str, out: str, variants: list[str], trace: bool, tag: str) -> list[dict]:
+def model_rows(dyn_p, starts, emit, sizes=(2048, 16384)) -> None:
+    """One ensemble-mean model step on ``rows`` states at each matmul precision: the kernel a
+    rollout step of the search runs (``B x alphas`` rows), its FLOP rate from XLA's count."""
+    from dexjax import dynamics as dyn
+
+    n = starts.shape[-1]
+    for rows in sizes:
+        s = jnp.asarray(np.resize(starts, (rows, n)))
+        a = jnp.zeros((rows, _action_size(dyn_p, s[0])))
+        for prec in ("default", "highest", "tensorfloat32", "bfloat16"):
+            def f(s, a, prec=prec):
+                if prec == "default":
+                    return jax.vmap(lambda x, u: dyn.predict(dyn_p, x, u))(s, a)
+                with jax.default_matmul_precision(prec):
+                    return jax.vmap(lambda x, u: dyn.predict(dyn_p, x, u))(s, a)
+            c = jax.jit(f).lower(s, a).compile()
+            flops = (c.cost_analysis() or {}).get("flops", float("nan"))
+            t = time_fn(lambda: c(s, a), warmup=2, repeats=20)
+            emit({"piece": "model step", "rows": rows, "precision": prec, **t,
+                  "tflops": flops / t["median_s"] / 1e12})
+
+
+def _action_size(dyn_p, x) -> int:
+    """``m`` from the model: the first layer's fan-in minus ``n``."""
+    fan_ins = sorted({int(v.shape[1]) for v in jax.tree.leaves(dyn_p)
+                      if getattr(v, "ndim", 0) == 3})
+    return fan_ins[0] - x.shape[-1]
+
+
+def run(state_path: str, out: str, variants: list[str], trace: bool, tag: str,
+        trace_variant: str = "", dump_hlo: bool = False, model: bool = False) -> list[dict]:
     from dexjax.config import Config
     from dexjax.train import step as step_lib
 
@@ -175,6 +207,8 @@ def run(state_path: str, out: str, variants: list[str], trace: bool, tag: str) -
         rows.append(r)
         print(json.dumps(r), flush=True)
 
+    if model:
+        model_rows(dyn_p, blob["starts"], emit)
     solvers, finals = {}, {}
     for name in variants:
         over = VARIANTS[name]
@@ -190,6 +224,8 @@ def run(state_path: str, out: str, variants: list[str], trace: bool, tag: str) -
         t0 = time.perf_counter()
         compiled = solve.lower(*args).compile()
         compile_s = time.perf_counter() - t0
+        if dump_hlo:
+            (outdir / f"hlo-{name}.txt").write_text(compiled.as_text())
         t = time_fn(lambda: compiled(*args), warmup=1, repeats=5)
         _, _, info = compiled(*args)
         final = np.asarray(info.cost_final)
@@ -207,7 +243,7 @@ def run(state_path: str, out: str, variants: list[str], trace: bool, tag: str) -
               "problems_per_s": B / t["median_s"], **_stats(info), **cmp})
         solvers[name] = (compiled, args)
     if trace and solvers:
-        name = next(iter(solvers))
+        name = trace_variant if trace_variant in solvers else next(iter(solvers))
         compiled, args = solvers[name]
         with tempfile.TemporaryDirectory() as d:
             jax.block_until_ready(compiled(*args))
@@ -235,6 +271,10 @@ def main(argv=None) -> int:
     r.add_argument("--variants", default="seq256,par256,par1024")
     r.add_argument("--no-trace", action="store_true")
     r.add_argument("--tag", default="")
+    r.add_argument("--trace-variant", default="", help="the variant profiled (default: first)")
+    r.add_argument("--dump-hlo", action="store_true", help="compiled HLO text per variant")
+    r.add_argument("--model", action="store_true",
+                   help="also time one batched model step at each matmul precision")
     a = ap.parse_args(argv)
     if a.cmd == "export":
         print(json.dumps(export(a.run, a.out, a.batch)))
@@ -243,7 +283,8 @@ def main(argv=None) -> int:
     bad = [v for v in names if v not in VARIANTS]
     if bad:
         ap.error(f"unknown variants {bad}; known: {sorted(VARIANTS)}")
-    run(a.state, a.out, names, trace=not a.no_trace, tag=a.tag)
+    run(a.state, a.out, names, trace=not a.no_trace, tag=a.tag, trace_variant=a.trace_variant,
+        dump_hlo=a.dump_hlo, model=a.model)
     return 0
 
 

@@ -403,6 +403,11 @@ def main(argv=None) -> dict:
     p.add_argument("--seeds", type=int, default=5)
     p.add_argument("--seed", type=int, default=0, help="root seed (also fixes the eval goals)")
     p.add_argument("--env-steps", type=int, default=None)
+    p.add_argument("--eval-interval", type=int, default=None,
+                   help="env steps between evaluations (default: the budget's); a multiple of "
+                        "the budget's env count (and of the PPO rollout for on-policy methods)."
+                        " Only the chunk length (when the host evaluates) changes; training is "
+                        "the same up to the float rounding of a differently compiled chunk")
     p.add_argument("--tiny", action="store_true")
     p.add_argument("--gpu-sized", action="store_true")
     p.add_argument("--out", default=str(OUT))
@@ -417,6 +422,10 @@ def main(argv=None) -> dict:
     if args.tiny and args.gpu_sized:
         p.error("--tiny and --gpu-sized exclude each other")
     budget = TINY if args.tiny else GPU if args.gpu_sized else DEFAULT
+    if args.eval_interval is not None:
+        if args.eval_interval <= 0:
+            p.error(f"--eval-interval must be positive, got {args.eval_interval}")
+        budget = dataclasses.replace(budget, eval_interval=args.eval_interval)
     if args.env_steps is None:
         args.env_steps = budget.env_steps
     if args.tiny and "--seeds" not in argv:
