@@ -247,6 +247,24 @@ def _no_trial(X, U, cost, dtype) -> _Trial:
     return _Trial(jnp.array(False), X, U, cost, jnp.zeros((), dtype), jnp.zeros((), jnp.int32))
 
 
+def _run_if(pred: jax.Array, fn: Callable, default):
+    """``fn()`` if ``pred`` else ``default`` (same pytree structure), as a ``while_loop`` of
+    zero or one trip.
+
+    Not ``lax.cond``: under ``vmap`` a cond with a batched predicate becomes a select whose
+    batching rule broadcasts EVERY operand to the batch, the closed-over model weights
+    included, so each problem's rollouts ran on its own copy of the weights: a batched GEMM
+    of 8 rows a matrix that streams ``B x`` the weights from memory (measured on an H100:
+    75 us per 256-wide layer call at B256, 85% of a planning round). A while loop keeps
+    unbatched constants unbatched; unbatched, it skips ``fn`` like the cond did.
+    """
+    def body(c):
+        return jnp.array(True), fn()
+
+    _, out = lax.while_loop(lambda c: pred & ~c[0], body, (jnp.array(False), default))
+    return out
+
+
 # ---------------------------------------------------------------------- μ schedule
 def _mu_increase(mu, delta, cfg: PlannerConfig):
     delta = jnp.maximum(cfg.delta0, delta * cfg.delta0)
@@ -303,10 +321,10 @@ def ilqr(dynamics_fn: DynamicsFn, cost_fn: CostFn, x0: jax.Array, U0: jax.Array,
             forward = functools.partial(_closed_loop, dynamics_fn, dyn_params, cost_fn,
                                         cost_params, c.X, c.U, bp, dtype=dtype,
                                         unroll=cfg.scan_unroll)
-            # Under vmap this cond becomes a select (both sides run) and ``run`` gates the
-            # search's own loop; unbatched it skips the search.
-            trial = lax.cond(run, lambda: search(forward, c.cost, c.X, c.U, cfg, dtype, run),
-                             lambda: _no_trial(c.X, c.U, c.cost, dtype))
+            # Skipped when unbatched; under vmap it runs if any problem needs it (``run``
+            # also gates the search's own loop). Not a lax.cond: see ``_run_if``.
+            trial = _run_if(run, lambda: search(forward, c.cost, c.X, c.U, cfg, dtype, run),
+                            _no_trial(c.X, c.U, c.cost, dtype))
             mu_d, delta_d = _mu_decrease(s.mu, s.delta, cfg)
             mu_i, delta_i = _mu_increase(s.mu, s.delta, cfg)
             mu = jnp.where(small, s.mu, jnp.where(trial.found, mu_d, mu_i))
