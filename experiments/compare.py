@@ -307,18 +307,26 @@ def aggregate(task: str, methods, args, budget: Budget, out: Path, tag: str = ""
 
 
 def _target(task: str, table: list[dict]) -> list[dict]:
-    """The issue's target: HVAT-SAC steps <= 0.6x SAC's, CIs apart at the two hardest levels."""
+    """The issue's target: HVAT-SAC steps <= 0.6x SAC's, CIs apart at the two hardest levels.
+
+    The HVAT-SAC method is ``hvat_sac`` when the study ran it, else its first ``hvat_sac_*``
+    variant (e.g. a study of ``sac`` and ``hvat_sac_paper_planner`` only), named in the rows.
+    """
     by = {(r["method"], r["threshold"]): r for r in table}
+    methods = list(dict.fromkeys(r["method"] for r in table))
+    hv = "hvat_sac" if "hvat_sac" in methods else next(
+        (m for m in methods if m.startswith("hvat_sac")), None)
     rows = []
     for th in THRESHOLDS:
-        h, s = by.get(("hvat_sac", th)), by.get(("sac", th))
+        h, s = by.get((hv, th)), by.get(("sac", th))
         if h is None or s is None:
             continue
         ratio = (h["steps_iqm"] / s["steps_iqm"]
                  if math.isfinite(h["steps_iqm"]) and math.isfinite(s["steps_iqm"])
                  else float("nan"))
         apart = h["steps_hi"] < s["steps_lo"]
-        rows.append({"task": task, "threshold": th, "hvat_sac_steps": h["steps_iqm"],
+        rows.append({"task": task, "threshold": th, "hvat_method": hv,
+                     "hvat_sac_steps": h["steps_iqm"],
                      "sac_steps": s["steps_iqm"], "ratio": ratio,
                      "ratio_ok": bool(math.isfinite(ratio) and ratio <= 0.6),
                      "ci_non_overlapping": bool(apart)})

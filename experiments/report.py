@@ -96,16 +96,20 @@ def claims(task: str, rows: list[dict]) -> list[str]:
     by: dict[str, dict] = {}
     for r in rows:
         by.setdefault(r["method"], {})[str(_num(r["threshold"]))] = r
-    if "hvat_sac" not in by:
+    # The study's HVAT-SAC: ``hvat_sac``, else its first ``hvat_sac_*`` variant (as the target).
+    hv = "hvat_sac" if "hvat_sac" in by else next((m for m in by if m.startswith("hvat_sac")),
+                                                  None)
+    if hv is None:
         return []
-    md = [f"Task `{task}`, HVAT-SAC against:", "",
+    name = "HVAT-SAC" if hv == "hvat_sac" else f"HVAT-SAC (`{hv}`)"
+    md = [f"Task `{task}`, {name} against:", "",
           "| baseline | " + " | ".join(f"score {t}" for t in THRESHOLDS) + " |",
           "|---|" + "---|" * len(THRESHOLDS)]
     for m, rr in by.items():
-        if m == "hvat_sac":
+        if m == hv:
             continue
         md.append(f"| {m} | " + " | ".join(
-            verdict(by["hvat_sac"].get(str(float(t))), rr.get(str(float(t))))
+            verdict(by[hv].get(str(float(t))), rr.get(str(float(t))))
             for t in THRESHOLDS) + " |")
     return md + [""]
 
@@ -186,7 +190,9 @@ def build(compare: Path, fig14: Path, out: Path, write: bool = True) -> str:
                for r in fin] + [""]
         tgt = _read(compare / f"target_{task}.csv")
         if tgt:
+            hv = tgt[0].get("hvat_method") or "hvat_sac"
             md += ["### The issue's target on this task", "",
+                   *([f"HVAT-SAC here is `{hv}`.", ""] if hv != "hvat_sac" else []),
                    "| threshold | HVAT-SAC steps | SAC steps | ratio (target <= 0.6) | "
                    "CIs non-overlapping |", "|---|---|---|---|---|"]
             for r in tgt:

@@ -146,3 +146,23 @@ def test_compare_variant_configs(tmp_path):
     assert dense.train.plan_every == max(1, base.train.plan_every // 4)
     assert dense.train.plan_batch == 2 * base.train.plan_batch
     assert dense.replay.hvat_fraction == 0.5 and dense.planner == base.planner
+
+
+def test_target_uses_the_studys_hvat_variant():
+    """``_target`` compares ``hvat_sac`` with ``sac``, or the study's ``hvat_sac_*`` variant
+    when ``hvat_sac`` was not run; ratios and CI separation by hand."""
+    from experiments import compare
+
+    def row(m, th, iqm, lo, hi):
+        return {"method": m, "threshold": th, "steps_iqm": iqm, "steps_lo": lo, "steps_hi": hi}
+
+    table = [row("sac", th, 1000.0, 900.0, 1100.0) for th in compare.THRESHOLDS]
+    table += [row("hvat_sac_paper_planner", th, 500.0, 400.0, 950.0)
+              for th in compare.THRESHOLDS]
+    t = compare._target("reach", table)
+    assert [r["hvat_method"] for r in t] == ["hvat_sac_paper_planner"] * len(compare.THRESHOLDS)
+    assert all(r["ratio"] == 0.5 and r["ratio_ok"] and not r["ci_non_overlapping"] for r in t)
+    table += [row("hvat_sac", th, 800.0, 700.0, 850.0) for th in compare.THRESHOLDS]
+    t = compare._target("reach", table)
+    assert all(r["hvat_method"] == "hvat_sac" and r["ratio"] == 0.8 and not r["ratio_ok"]
+               and r["ci_non_overlapping"] for r in t)
