@@ -425,6 +425,33 @@ def test_jacobian_precision_reaches_the_jacobian_dots():
     np.testing.assert_allclose(high.lxx, base.lxx)
 
 
+@pytest.mark.parametrize("line_search", ["sequential", "parallel"])
+def test_vmapped_solve_keeps_the_model_weights_unbatched(line_search):
+    """Under ``vmap`` no model weight may gain the problem axis: a ``lax.cond`` with a batched
+    predicate broadcast every operand (weights included) to the batch, so each problem ran
+    on its own weight copy (85% of an H100 planning round). Oracle: the jaxpr holds no
+    ``[B, h2, h1]`` array, the shape of the inner weight with the batch in front (Jacobian
+    and activation intermediates are ``[B, ., h]``-shaped, never ``[B, h2, h1]``)."""
+    B, h1, h2 = 7, 6, 9
+    k1, k2, k3 = jax.random.split(jax.random.PRNGKey(5), 3)
+    params = {"W1": jax.random.normal(k1, (h1, N_NL + M_NL)),
+              "W2": jax.random.normal(k2, (h2, h1)) / 3.0,
+              "W3": jax.random.normal(k3, (N_NL, h2)) / 3.0}
+
+    def model(p, x, u):
+        h = jnp.tanh(p["W2"] @ jnp.tanh(p["W1"] @ jnp.concatenate([x, u])))
+        return x + 0.3 * jnp.tanh(p["W3"] @ h)
+
+    cfg = PlannerConfig(horizon=4, max_iterations=3, line_search=line_search)
+    X0 = jax.random.normal(jax.random.PRNGKey(6), (B, N_NL))
+    U0 = jnp.zeros((B, 4, M_NL))
+    goal = jnp.zeros((N_NL,))
+    txt = str(jax.make_jaxpr(jax.vmap(
+        lambda x0, U: planner.ilqr(model, goal_cost, x0, U, cfg, params, goal)))(X0, U0))
+    assert f"f32[{h2},{h1}]" in txt  # the weight itself is there, unbatched
+    assert f"f32[{B},{h2},{h1}]" not in txt, "the inner weight was broadcast to the batch"
+
+
 def test_unrolled_cholesky_matches_lapack(x64):
     from dexjax.planner import lqr
 
