@@ -209,8 +209,10 @@ def backward_pass(lin: Linearization, mu: jax.Array, regularization: str = "stat
     def step(carry, s):
         vx, vxx, ok = carry
         Z = s["Z"]
-        q = s["lxu"] + Z.T @ vx
-        Q = s["Lxu"] + Z.T @ (vxx @ Z)
+        # [Q | q] from one product Z^T [V'_xx Z | V'_x]: two matmuls a step, not three.
+        P = Z.T @ jnp.concatenate([vxx @ Z, vx[:, None]], axis=1)  # [n+m, n+m+1]
+        q = s["lxu"] + P[:, -1]
+        Q = s["Lxu"] + P[:, :-1]
         if "fxu" in s:  # DDP: the dynamics curvature weighted by the costate V'_x
             Q = Q + jnp.einsum("i,ijk->jk", vx, s["fxu"])
         Q = 0.5 * (Q + Q.T)
@@ -224,10 +226,13 @@ def backward_pass(lin: Linearization, mu: jax.Array, regularization: str = "stat
         # V_x  = Q_x  + K^T Q_uu k + K^T Q_u  + Q_ux^T k
         # V_xx = Q_xx + K^T Q_uu K + K^T Q_ux + Q_ux^T K
         G = quu @ kK + jnp.concatenate([qu[:, None], qux], axis=1)  # [m, 1+n]
-        V = jnp.concatenate([qx[:, None], qxx], axis=1) + K.T @ G + qux.T @ kK
+        # K^T G + Q_ux^T kK as one [n, 2m] @ [2m, 1+n] product.
+        V = jnp.concatenate([qx[:, None], qxx], axis=1) + (
+            jnp.concatenate([K.T, qux.T], axis=1) @ jnp.concatenate([G, kK], axis=0))
         vx, vxx = V[:, 0], V[:, 1:]
         vxx = 0.5 * (vxx + vxx.T)
-        return (vx, vxx, ok & ok_t), (k, K, k @ qu, 0.5 * k @ (quu @ k))
+        # G[:, 0] = Q_uu k + Q_u, so k^T Q_uu k needs no further product.
+        return (vx, vxx, ok & ok_t), (k, K, jnp.sum(k * qu), 0.5 * jnp.sum(k * (G[:, 0] - qu)))
 
     init = (lin.lx[-1], lin.lxx[-1], jnp.array(True))
     (_, _, ok), (k, K, d1, d2) = lax.scan(step, init, xs, reverse=True, unroll=unroll)
