@@ -140,9 +140,12 @@ VARIANTS = {
                     "planner.jacobian_precision": "tensorfloat32"},
     "cpu8": {"planner.line_search": "sequential", "train.plan_batch": 8,
              "planner.max_iterations": 3},  # a CPU smoke size
-    "cpu8rev": {"planner.line_search": "sequential", "train.plan_batch": 8,
-                "planner.max_iterations": 3, "planner.jacobian": "forward",
-                "planner.jacobian_precision": "highest"},
+    "cpu8hi": {"planner.line_search": "sequential", "train.plan_batch": 8,
+               "planner.max_iterations": 3, "planner.jacobian_precision": "highest"},
+    # the paper's sequential search with its whole step-size grid in one rollout (the same
+    # accepted step as the chunk loop of 8; no chunk loop to run to the slowest problem)
+    "seq256c0": {"planner.line_search": "sequential", "train.plan_batch": 256,
+                 "planner.line_search_chunk": 0},
     "seq256i5": {"planner.line_search": "sequential", "train.plan_batch": 256,
                  "planner.max_iterations": 5},
 }
@@ -158,7 +161,7 @@ def _stats(info) -> dict:
     return d
 
 
-def model_rows(dyn_p, starts, emit, sizes=(2048, 16384)) -> None:
+def model_rows(dyn_p, starts, action_size: int, emit, sizes=(2048, 16384)) -> None:
     """One ensemble-mean model step on ``rows`` states at each matmul precision: the kernel a
     rollout step of the search runs (``B x alphas`` rows), its FLOP rate from XLA's count."""
     from dexjax import dynamics as dyn
@@ -166,7 +169,7 @@ def model_rows(dyn_p, starts, emit, sizes=(2048, 16384)) -> None:
     n = starts.shape[-1]
     for rows in sizes:
         s = jnp.asarray(np.resize(starts, (rows, n)))
-        a = jnp.zeros((rows, _action_size(dyn_p, s[0])))
+        a = jnp.zeros((rows, action_size))
         for prec in ("default", "highest", "tensorfloat32", "bfloat16"):
             def f(s, a, prec=prec):
                 if prec == "default":
@@ -178,13 +181,6 @@ def model_rows(dyn_p, starts, emit, sizes=(2048, 16384)) -> None:
             t = time_fn(lambda: c(s, a), warmup=2, repeats=20)
             emit({"piece": "model step", "rows": rows, "precision": prec, **t,
                   "tflops": flops / t["median_s"] / 1e12})
-
-
-def _action_size(dyn_p, x) -> int:
-    """``m`` from the model: the first layer's fan-in minus ``n``."""
-    fan_ins = sorted({int(v.shape[1]) for v in jax.tree.leaves(dyn_p)
-                      if getattr(v, "ndim", 0) == 3})
-    return fan_ins[0] - x.shape[-1]
 
 
 def run(state_path: str, out: str, variants: list[str], trace: bool, tag: str,
@@ -208,7 +204,7 @@ def run(state_path: str, out: str, variants: list[str], trace: bool, tag: str,
         print(json.dumps(r), flush=True)
 
     if model:
-        model_rows(dyn_p, blob["starts"], emit)
+        model_rows(dyn_p, blob["starts"], _env_agent(base)[0].action_size, emit)
     solvers, finals = {}, {}
     for name in variants:
         over = VARIANTS[name]
