@@ -48,6 +48,15 @@ across runs: compare within a line only). Prediction -> measurement -> decision:
   chunked sequential search's figure includes its wasted rollouts (~2.4x the one-at-a-time
   count); time is the honest comparison.
 
+* Session 6 (found on an H100 with ``bench/profile_plan.py``): the inner loop's ``lax.cond``
+  around the search, under vmap, broadcast the model weights to every problem (a cond with a
+  batched predicate becomes a select that batches all operands), so the rollouts ran batched
+  GEMMs over per-problem weight copies. Replaced by a 0-or-1-trip while_loop
+  (``ilqr._run_if``). Measured: H100 B4096 parallel 1654 -> 670 ms, sequential 4781 -> 1264
+  ms; CPU B256 vmap sequential 10.7 -> 4.0 s; CPU map mode unchanged (no batch axis). Kept.
+* Session 6: the Riccati step with 5 dots instead of 8 (``[Q | q]`` from one product, the
+  value update as one product). Measured: CPU B64 map-mode solve 4-10% faster. Kept.
+
 What bounds it now: under vmap the outer loop runs max over the batch of the iteration count
 (mean ~11, max 20), so ~half the linearisations are for finished problems; the per-problem
 time at B16 is still ~2.5x the unbatched one. Not tried yet: jacrev for n < n+m, skipping
