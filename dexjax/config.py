@@ -121,7 +121,8 @@ class PlannerConfig:
     ``n + m`` JVPs a step), ``"reverse"`` (``jax.jacrev``, ``n`` VJPs a step) or ``"auto"``
     (reverse on CPU, where it measured 1.26x faster on the bench MLP's Jacobians, when the
     dynamics can be reverse-differentiated, e.g. not MJX's physics step; forward on other
-    backends, where it has not been measured). Same values to rounding."""
+    backends: on an H100 reverse measured only 2.5% faster on a whole HVAT round, before the
+    session-6 planner fix, and is not re-measured). Same values to rounding."""
     jacobian_precision: str = "default"
     """Matmul precision of the dynamics Jacobians only (``jax.default_matmul_precision``):
     ``"default"`` (the backend's), ``"highest"`` (full fp32), ``"tensorfloat32"`` or
@@ -131,8 +132,9 @@ class PlannerConfig:
     linearisation is most of a solve's FLOPs (``bench/profile_plan.py``)."""
     scan_unroll: int = 1
     """``lax.scan`` unroll factor of the rollouts and the Riccati pass (1 = a loop; the horizon
-    = straight-line code). No effect on CPU (measured B16: 0.272 vs 0.274 s, 3x the compile
-    time); on a GPU it removes loop trips (bench/ilqr_sweep.py)."""
+    = straight-line code). No gain measured anywhere: CPU vmap B16 0.272 vs 0.274 s (3x the
+    compile time), CPU map B64 slower (666 -> 738 ms), H100 HVAT-SAC step 14.5 vs 14.0 s a
+    chunk (bench/README.md)."""
     batch_mode: str = "auto"
     """How a batch of planning problems (HVAT) is solved: ``"vmap"`` (one batched solve: every
     loop runs until the slowest problem ends; the GPU's choice), ``"map"`` (``lax.map``, one
