@@ -133,7 +133,7 @@ class PlannerConfig:
     scan_unroll: int = 1
     """``lax.scan`` unroll factor of the rollouts and the Riccati pass (1 = a loop; the horizon
     = straight-line code). No gain measured anywhere: CPU vmap B16 0.272 vs 0.274 s (3x the
-    compile time), CPU map B64 slower (666 -> 738 ms), H100 HVAT-SAC step 14.5 vs 14.0 s a
+    compile time), CPU map B64 slower (666 -> 738 ms), H100 HVAT-SAC step 14.0 -> 14.5 s a
     chunk (bench/README.md)."""
     batch_mode: str = "auto"
     """How a batch of planning problems (HVAT) is solved: ``"vmap"`` (one batched solve: every
