@@ -119,35 +119,30 @@ def summarize_trace(trace_dir: str, wall_s: float, top: int = 15) -> dict:
 
 
 # ---------------------------------------------------------------------- timing
+def _v(line_search: str, batch: int, **planner_over) -> dict:
+    """Config overrides of one variant: search, planning batch, ``planner.*`` extras."""
+    return {"planner.line_search": line_search, "train.plan_batch": batch,
+            **{f"planner.{k}": v for k, v in planner_over.items()}}
+
+
 VARIANTS = {
-    "seq256": {"planner.line_search": "sequential", "train.plan_batch": 256},
-    "par256": {"planner.line_search": "parallel", "train.plan_batch": 256},
-    "par1024": {"planner.line_search": "parallel", "train.plan_batch": 1024},
-    "seq1024": {"planner.line_search": "sequential", "train.plan_batch": 1024},
-    "par256u15": {"planner.line_search": "parallel", "train.plan_batch": 256,
-                  "planner.scan_unroll": 15},
-    "par256rev": {"planner.line_search": "parallel", "train.plan_batch": 256,
-                  "planner.jacobian": "reverse"},
-    "par256tf32": {"planner.line_search": "parallel", "train.plan_batch": 256,
-                   "planner.jacobian_precision": "tensorfloat32"},
-    "par256hi": {"planner.line_search": "parallel", "train.plan_batch": 256,
-                 "planner.jacobian_precision": "highest"},
-    "par256bf16": {"planner.line_search": "parallel", "train.plan_batch": 256,
-                   "planner.jacobian_precision": "bfloat16"},
-    "seq256tf32": {"planner.line_search": "sequential", "train.plan_batch": 256,
-                   "planner.jacobian_precision": "tensorfloat32"},
-    "par1024tf32": {"planner.line_search": "parallel", "train.plan_batch": 1024,
-                    "planner.jacobian_precision": "tensorfloat32"},
-    "cpu8": {"planner.line_search": "sequential", "train.plan_batch": 8,
-             "planner.max_iterations": 3},  # a CPU smoke size
-    "cpu8hi": {"planner.line_search": "sequential", "train.plan_batch": 8,
-               "planner.max_iterations": 3, "planner.jacobian_precision": "highest"},
+    "seq256": _v("sequential", 256),
+    "par256": _v("parallel", 256),
+    "par1024": _v("parallel", 1024),
+    "seq1024": _v("sequential", 1024),
+    "par256u15": _v("parallel", 256, scan_unroll=15),
+    "par256rev": _v("parallel", 256, jacobian="reverse"),
+    "par256tf32": _v("parallel", 256, jacobian_precision="tensorfloat32"),
+    "par256hi": _v("parallel", 256, jacobian_precision="highest"),
+    "par256bf16": _v("parallel", 256, jacobian_precision="bfloat16"),
+    "seq256tf32": _v("sequential", 256, jacobian_precision="tensorfloat32"),
+    "par1024tf32": _v("parallel", 1024, jacobian_precision="tensorfloat32"),
+    "cpu8": _v("sequential", 8, max_iterations=3),  # a CPU smoke size
+    "cpu8hi": _v("sequential", 8, max_iterations=3, jacobian_precision="highest"),
     # the paper's sequential search with its whole step-size grid in one rollout (the same
     # accepted step as the chunk loop of 8; no chunk loop to run to the slowest problem)
-    "seq256c0": {"planner.line_search": "sequential", "train.plan_batch": 256,
-                 "planner.line_search_chunk": 0},
-    "seq256i5": {"planner.line_search": "sequential", "train.plan_batch": 256,
-                 "planner.max_iterations": 5},
+    "seq256c0": _v("sequential", 256, line_search_chunk=0),
+    "seq256i5": _v("sequential", 256, max_iterations=5),
 }
 
 
