@@ -128,8 +128,9 @@ class PlannerConfig:
     ``"default"`` (the backend's), ``"highest"`` (full fp32), ``"tensorfloat32"`` or
     ``"bfloat16"``. Rollouts, costs and the Riccati pass keep the default, so a step is still
     accepted only when the cost at working precision decreases: a rougher Jacobian can change
-    the search direction, never accept an increase. No effect on CPU; on a GPU the
-    linearisation is most of a solve's FLOPs (``bench/profile_plan.py``)."""
+    the search direction, never accept an increase. No effect on CPU. On an H100 the default
+    already runs f32 matmuls as TF32, so ``"tensorfloat32"`` compiles to the same kernels and
+    ``"highest"`` cost 7% on an HVAT round (``bench/README.md``, session 6)."""
     scan_unroll: int = 1
     """``lax.scan`` unroll factor of the rollouts and the Riccati pass (1 = a loop; the horizon
     = straight-line code). No gain measured anywhere: CPU vmap B16 0.272 vs 0.274 s (3x the

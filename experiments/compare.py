@@ -306,6 +306,15 @@ def aggregate(task: str, methods, args, budget: Budget, out: Path, tag: str = ""
     return {"table": table, "final": final, "target": target, "oracle": orc}
 
 
+def hvat_method(methods) -> str | None:
+    """The study's HVAT-SAC method: ``hvat_sac`` when it was run, else the first
+    ``hvat_sac_*`` variant among ``methods`` (in order), else None."""
+    methods = list(methods)
+    if "hvat_sac" in methods:
+        return "hvat_sac"
+    return next((m for m in methods if m.startswith("hvat_sac")), None)
+
+
 def _target(task: str, table: list[dict]) -> list[dict]:
     """The issue's target: HVAT-SAC steps <= 0.6x SAC's, CIs apart at the two hardest levels.
 
@@ -313,9 +322,7 @@ def _target(task: str, table: list[dict]) -> list[dict]:
     variant (e.g. a study of ``sac`` and ``hvat_sac_paper_planner`` only), named in the rows.
     """
     by = {(r["method"], r["threshold"]): r for r in table}
-    methods = list(dict.fromkeys(r["method"] for r in table))
-    hv = "hvat_sac" if "hvat_sac" in methods else next(
-        (m for m in methods if m.startswith("hvat_sac")), None)
+    hv = hvat_method(dict.fromkeys(r["method"] for r in table))
     rows = []
     for th in THRESHOLDS:
         h, s = by.get((hv, th)), by.get(("sac", th))

@@ -25,6 +25,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from experiments.compare import hvat_method  # noqa: E402
+
 THRESHOLDS = ("0.25", "0.5", "0.75", "0.9")
 
 
@@ -96,9 +98,7 @@ def claims(task: str, rows: list[dict]) -> list[str]:
     by: dict[str, dict] = {}
     for r in rows:
         by.setdefault(r["method"], {})[str(_num(r["threshold"]))] = r
-    # The study's HVAT-SAC: ``hvat_sac``, else its first ``hvat_sac_*`` variant (as the target).
-    hv = "hvat_sac" if "hvat_sac" in by else next((m for m in by if m.startswith("hvat_sac")),
-                                                  None)
+    hv = hvat_method(by)  # the same HVAT-SAC method as the target table's
     if hv is None:
         return []
     name = "HVAT-SAC" if hv == "hvat_sac" else f"HVAT-SAC (`{hv}`)"
