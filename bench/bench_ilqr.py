@@ -207,8 +207,9 @@ def _run_batch(batch: int, quick: bool) -> list[dict]:
         # vmap on CPU: linearise 5 steps at a time (cache-sized, PlannerConfig docs);
         # otherwise the default whole-horizon linearisation.
         chunk = 5 if (mode == "vmap" and jax.default_backend() == "cpu") else 0
-        cfg = PlannerConfig(horizon=HOR, max_iterations=ITERS, line_search=ls,
-                            linearize_chunk=chunk)
+        cfg = planner.resolve_line_search_chunk(
+            PlannerConfig(horizon=HOR, max_iterations=ITERS, line_search=ls,
+                          linearize_chunk=chunk), planner.resolve_batch_mode(mode))
         solve = jax.jit(planner.batch_solver(
             lambda x0, U, g: planner.ilqr(mlp, cost, x0, U, cfg, p, g), mode))
         t = time_fn(lambda: solve(X0, U0, G), warmup=1, repeats=2 if quick else 3)
@@ -228,6 +229,9 @@ def _run_batch(batch: int, quick: bool) -> list[dict]:
                         mean_iterations=float(jnp.mean(info.iterations)),
                         mean_rollouts=float(jnp.mean(info.num_rollouts)),
                         linearize_chunk=chunk, jacobian=jac,
+                        line_search_chunk=cfg.line_search_chunk,
+                        riccati_precision=cfg.riccati_precision,
+                        mean_backward_passes=float(jnp.mean(info.num_backward_passes)),
                         gflops=gflops, matmul_gflops=peak, fraction_of_matmul=gflops / peak,
                         batch=batch))
     return rows

@@ -86,9 +86,12 @@ _MODELS = {"": mlp, "tensorfloat32": _model_at("tensorfloat32"),
 
 
 def solve_row(X0, U0, G, p, *, chunk: int, precision: str | None, iters: int = ITERS,
-              model_precision: str = "", unroll: int = 1) -> dict:
+              model_precision: str = "", unroll: int = 1, riccati: str = "highest") -> dict:
+    """One whole solve. ``precision``: ``jax.default_matmul_precision`` around everything
+    (``None``: the backend default); ``model_precision``: the MLP's own matmuls;
+    ``riccati``: ``PlannerConfig.riccati_precision`` (backward pass + feedback term)."""
     cfg = PlannerConfig(horizon=HOR, max_iterations=iters, line_search="parallel",
-                        linearize_chunk=chunk, scan_unroll=unroll)
+                        linearize_chunk=chunk, scan_unroll=unroll, riccati_precision=riccati)
     f = _MODELS[model_precision]
     with _precision(precision):
         solve = jax.jit(jax.vmap(lambda x0, U, g: planner.ilqr(f, cost, x0, U, cfg, p, g)))
@@ -98,12 +101,17 @@ def solve_row(X0, U0, G, p, *, chunk: int, precision: str | None, iters: int = I
     fl = float(np.sum(_flops(np.asarray(info.iterations), np.asarray(info.num_backward_passes),
                              np.asarray(info.num_rollouts), jac)))
     return {"piece": "solve", "linearize_chunk": chunk, "precision": precision or "default",
-            "model_precision": model_precision or "same", "scan_unroll": unroll,
+            "model_precision": model_precision or "same", "riccati_precision": riccati,
+            "scan_unroll": unroll,
             "max_iterations": iters, "jacobian": jac, **t, "gflops": fl / t["median_s"] / 1e9,
             "final_mean_cost": float(jnp.mean(info.cost_final)),
             "initial_mean_cost": float(jnp.mean(info.cost_initial)),
             "mean_iterations": float(jnp.mean(info.iterations)),
             "max_iterations_run": int(jnp.max(info.iterations)),
+            "mean_backward_passes": float(jnp.mean(info.num_backward_passes)),
+            "max_backward_passes": int(jnp.max(info.num_backward_passes)),
+            "mean_backward_failures": float(jnp.mean(info.num_backward_failures)),
+            "mean_rollouts": float(jnp.mean(info.num_rollouts)),
             "final_costs": np.asarray(info.cost_final)}
 
 
@@ -136,13 +144,17 @@ def main(argv=None) -> int:
             emit(r)
     ref = None
     # Most informative first: a call that runs out of time keeps the rows printed so far.
-    for chunk, prec, mprec, unroll in [
-            (5, None, "", 1), (0, None, "", 1), (0, None, "", HOR), (0, "highest", "", 1),
-            (0, None, "tensorfloat32", 1), (0, "tensorfloat32", "", 1),
-            (0, None, "bfloat16", 1), (0, "bfloat16", "", 1)]:
+    # The first row (all fp32) is the reference of the cost differences. Session 7 (H200):
+    # all-fp32 solved 2.2x faster than the default (TF32 on the GPU), hence the
+    # ``riccati`` rows: the LQR part alone at fp32 vs the backend default.
+    for chunk, prec, mprec, unroll, ric in [
+            (0, "highest", "", 1, "highest"), (0, None, "", 1, "default"),
+            (0, None, "", 1, "highest"), (0, None, "bfloat16", 1, "highest"),
+            (0, "bfloat16", "", 1, "highest"), (5, None, "", 1, "highest"),
+            (0, None, "", HOR, "highest"), (0, None, "tensorfloat32", 1, "highest")]:
         r = solve_row(X0, U0, G, p, chunk=chunk, precision=prec, model_precision=mprec,
-                      unroll=unroll)
-        if prec == "highest":
+                      unroll=unroll, riccati=ric)
+        if ref is None:
             ref = r["final_costs"]
         if ref is not None:
             rel = np.abs(r["final_costs"] - ref) / np.maximum(np.abs(ref), 1e-12)

@@ -143,6 +143,13 @@ VARIANTS = {
     # accepted step as the chunk loop of 8; no chunk loop to run to the slowest problem)
     "seq256c0": _v("sequential", 256, line_search_chunk=0),
     "seq256i5": _v("sequential", 256, max_iterations=5),
+    # session 7: the session-6 defaults (chunk loop of 8, Riccati pass at the backend's
+    # default precision, TF32 on a GPU) against the new ones (auto chunk, fp32 Riccati)
+    "seq256c8tf": _v("sequential", 256, line_search_chunk=8, riccati_precision="default"),
+    "seq256c0tf": _v("sequential", 256, line_search_chunk=0, riccati_precision="default"),
+    "seq256c8": _v("sequential", 256, line_search_chunk=8),
+    "par256tf": _v("parallel", 256, riccati_precision="default"),
+    "seq1024tf": _v("sequential", 1024, line_search_chunk=8, riccati_precision="default"),
 }
 
 
@@ -186,6 +193,11 @@ def run(state_path: str, out: str, variants: list[str], trace: bool, tag: str,
     with open(state_path, "rb") as f:
         blob = pickle.load(f)
     base = Config.from_json(blob["config"])
+    # The exported run's config holds the planner defaults of its day; the variants are
+    # relative to this checkout's defaults for the fields they study.
+    fresh = Config().planner
+    base = base.replace(**{f"planner.{k}": getattr(fresh, k)
+                           for k in ("line_search_chunk", "riccati_precision")})
     dyn_p = jax.tree.map(jnp.asarray, blob["dyn"])
     pol_p = jax.tree.map(jnp.asarray, blob["pol"])
     outdir = Path(out)

@@ -107,10 +107,14 @@ class PlannerConfig:
     """``"sequential"`` (paper) or ``"parallel"`` (K step sizes in one vmapped rollout)."""
     num_parallel_alphas: int = 8
     """Step sizes evaluated at once by the parallel line search."""
-    line_search_chunk: int = 8
+    line_search_chunk: int = -1
     """Step sizes the sequential search evaluates at once (one vmapped rollout), in order; the
     first (largest) decreasing one wins, so the accepted step equals the one-at-a-time search's.
-    1 is the classical loop; 0 evaluates the whole grid at once (branch-free)."""
+    1 is the classical loop; 0 evaluates the whole grid at once (branch-free); -1 ("auto")
+    is 0 for a batch vmapped on an accelerator and 8 otherwise (one problem, ``lax.map`` or a
+    CPU vmap). Under a GPU vmap the chunk loop runs until the slowest problem has a step, so
+    the whole grid at once measured 1.49x faster on an HVAT round (0.348 vs 0.519 s, 256
+    problems, H200, same accepted steps; ``bench/README.md``, session 7)."""
     linearize_chunk: int = 0
     """Time steps whose dynamics Jacobians are formed at once (0: the whole horizon). 0 is
     fastest for one problem at a time (``batch_mode="map"``, the CPU default: 1.2x over 5 at
@@ -131,6 +135,14 @@ class PlannerConfig:
     the search direction, never accept an increase. No effect on CPU. On an H100 the default
     already runs f32 matmuls as TF32, so ``"tensorfloat32"`` compiles to the same kernels and
     ``"highest"`` cost 7% on an HVAT round (``bench/README.md``, session 6)."""
+    riccati_precision: str = "highest"
+    """Matmul precision of the LQR part of the solve: the Riccati backward pass and the
+    feedback term ``K (x - X)`` of the line-search rollouts (the model keeps the default, see
+    ``jacobian_precision``). Same choices as ``jacobian_precision``. ``"highest"`` (full fp32)
+    costs no measurable FLOPs (``n + m`` = 36 at most) and on a GPU, whose default f32 matmul
+    is TF32, it keeps the ``Q_uu`` factorisation and the expected decrease accurate: a TF32
+    Riccati pass fails and retries more often, which under ``vmap`` holds up the whole batch
+    (``bench/README.md``, session 7). No effect on CPU."""
     scan_unroll: int = 1
     """``lax.scan`` unroll factor of the rollouts and the Riccati pass (1 = a loop; the horizon
     = straight-line code). No gain measured anywhere: CPU vmap B16 0.272 vs 0.274 s (3x the
@@ -396,11 +408,15 @@ class Config:
             raise ValueError(f"planner.alpha_min must be in (0, 1], got {p.alpha_min}")
         _choice("planner.line_search", p.line_search, ("sequential", "parallel"))
         _positive_int("planner.num_parallel_alphas", p.num_parallel_alphas)
-        _nonnegative("planner.line_search_chunk", p.line_search_chunk)
+        if not isinstance(p.line_search_chunk, int) or p.line_search_chunk < -1:
+            raise ValueError("planner.line_search_chunk must be an int >= -1 (-1: auto, 0: the "
+                             f"whole grid), got {p.line_search_chunk!r}")
         _nonnegative("planner.linearize_chunk", p.linearize_chunk)
         _positive_int("planner.scan_unroll", p.scan_unroll)
         _choice("planner.jacobian", p.jacobian, ("auto", "forward", "reverse"))
         _choice("planner.jacobian_precision", p.jacobian_precision,
+                ("default", "highest", "tensorfloat32", "bfloat16"))
+        _choice("planner.riccati_precision", p.riccati_precision,
                 ("default", "highest", "tensorfloat32", "bfloat16"))
         _choice("planner.batch_mode", p.batch_mode, ("auto", "vmap", "map"))
         _choice("planner.regularization", p.regularization, ("state", "control"))

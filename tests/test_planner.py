@@ -425,6 +425,72 @@ def test_jacobian_precision_reaches_the_jacobian_dots():
     np.testing.assert_allclose(high.lxx, base.lxx)
 
 
+def test_riccati_precision_reaches_the_lqr_dots_and_not_the_model():
+    """``riccati_precision`` sets the precision of every dot of the backward pass and of the
+    rollouts' feedback ``K (x - X)``, and of no model dot, checked on the jaxpr of a whole
+    solve: the model's dots are the ones a model that forces its own matmuls to HIGHEST marks
+    (the jaxprs are the same program up to precision, dot for dot). On CPU, where f32 matmuls
+    are full fp32 either way, the solve is unchanged."""
+    import re
+
+    kp, kx, ku, kg = jax.random.split(jax.random.PRNGKey(6), 4)
+    params = _mlp_params(kp)
+    x0, U0 = jax.random.normal(kx, (N_NL,)), jax.random.normal(ku, (10, M_NL))
+    goal = jax.random.normal(kg, (N_NL,))
+    X = planner.rollout(mlp_dynamics, params, x0, U0)
+    lin = planner.linearize(mlp_dynamics, goal_cost, params, goal, X, U0)
+
+    bwd = str(jax.make_jaxpr(lambda lin: planner.backward_pass(
+        lin, 0.1, "state", precision="highest"))(lin))
+    n_dots = bwd.count("dot_general[")
+    assert n_dots > 0 and len(re.findall(r"precision=\(Precision\.HIGHEST", bwd)) == n_dots
+    assert "Precision.HIGHEST" not in str(jax.make_jaxpr(
+        lambda lin: planner.backward_pass(lin, 0.1, "state"))(lin))
+
+    def fp32_model(p, x, u):
+        with jax.default_matmul_precision("highest"):
+            return mlp_dynamics(p, x, u)
+
+    def solve(ric, f=mlp_dynamics):
+        cfg = PlannerConfig(horizon=10, max_iterations=4, riccati_precision=ric)
+        return lambda x0, U0: planner.ilqr(f, goal_cost, x0, U0, cfg, params, goal)
+
+    def highest(fn):  # is each dot_general of fn's jaxpr at HIGHEST, in program order
+        jaxpr = str(jax.make_jaxpr(fn)(x0, U0))
+        return [("HIGHEST" in m) for m in re.findall(r"= dot_general\[(.*?)preferred_element",
+                                                      jaxpr, re.DOTALL)]
+
+    is_model = highest(solve("default", fp32_model))
+    ric = highest(solve("highest"))
+    assert len(ric) == len(is_model) and any(is_model) and not all(is_model)
+    assert ric == [not m for m in is_model]
+    assert not any(highest(solve("default")))
+    a, b = solve("highest")(x0, U0), solve("default")(x0, U0)
+    np.testing.assert_allclose(a[1], b[1], rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(a[2].iterations, b[2].iterations)
+
+
+def test_auto_line_search_chunk(monkeypatch):
+    """``line_search_chunk = -1``: the whole grid (0) for a vmapped batch on an accelerator,
+    8 otherwise; an explicit chunk is never changed; the solver itself reads -1 as 8."""
+    import importlib
+
+    ilqr_mod = importlib.import_module("dexjax.planner.ilqr")
+
+    auto = PlannerConfig()
+    assert auto.line_search_chunk == -1
+    for mode in ("map", "vmap"):
+        assert planner.resolve_line_search_chunk(auto, mode).line_search_chunk == 8  # CPU
+    assert planner.resolve_line_search_chunk(auto, "map").line_search_chunk == 8
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    assert planner.resolve_line_search_chunk(auto, "vmap").line_search_chunk == 0
+    assert planner.resolve_line_search_chunk(auto, "map").line_search_chunk == 8
+    fixed = dataclasses.replace(auto, line_search_chunk=4)
+    assert planner.resolve_line_search_chunk(fixed, "vmap") is fixed
+    assert ilqr_mod._chunk_size(auto) == ilqr_mod._chunk_size(
+        dataclasses.replace(auto, line_search_chunk=8)) == 8
+
+
 @pytest.mark.parametrize("line_search", ["sequential", "parallel"])
 def test_vmapped_solve_keeps_the_model_weights_unbatched(line_search):
     """Under ``vmap`` no model weight may gain the problem axis: a ``lax.cond`` with a batched

@@ -28,6 +28,7 @@ Regularisation schedule (Tassa, Erez & Todorov 2012, Sec. II-F) and Table 3's sy
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from typing import Any, Callable, NamedTuple
@@ -37,7 +38,8 @@ import jax.numpy as jnp
 from jax import lax
 
 from dexjax.config import PlannerConfig
-from dexjax.planner.lqr import BackwardResult, CostFn, DynamicsFn, backward_pass, linearize
+from dexjax.planner.lqr import (BackwardResult, CostFn, DynamicsFn, backward_pass, linearize,
+                                matmul_precision)
 
 
 class ILQRInfo(NamedTuple):
@@ -163,11 +165,16 @@ def _safe(c: jax.Array, dtype) -> jax.Array:
 
 
 def _closed_loop(dynamics_fn, dyn_params, cost_fn, cost_params, X, U, bp: BackwardResult,
-                 alpha, dtype, unroll: int = 1):
-    """Forward pass ``u_t = U_t + alpha k_t + K_t (x_t - X_t)``; returns (X, U, safe cost)."""
+                 alpha, dtype, unroll: int = 1, precision: str = "default"):
+    """Forward pass ``u_t = U_t + alpha k_t + K_t (x_t - X_t)``; returns (X, U, safe cost).
+
+    ``precision``: matmul precision of the feedback ``K_t (x_t - X_t)`` only (the model keeps
+    the default; ``PlannerConfig.riccati_precision``)."""
     def step(x, inp):
         xr, ur, k, K = inp
-        u = ur + alpha * k + K @ (x - xr)
+        with matmul_precision(precision):
+            fb = K @ (x - xr)
+        u = ur + alpha * k + fb
         return dynamics_fn(dyn_params, x, u), (x, u)
 
     xH, (Xs, Un) = lax.scan(step, X[0], (X[:-1], U, bp.k, bp.K), unroll=unroll)
@@ -181,9 +188,28 @@ def _num_alphas(cfg: PlannerConfig) -> int:
     return int(math.floor(math.log(1.0 / cfg.alpha_min) / math.log(cfg.alpha_decay) + 1e-9)) + 1
 
 
+AUTO_CHUNK = 8
+"""What ``line_search_chunk = -1`` ("auto") means when the solve is not a GPU vmap."""
+
+
+def resolve_line_search_chunk(cfg: PlannerConfig, mode: str) -> PlannerConfig:
+    """``cfg`` with ``line_search_chunk = -1`` ("auto") resolved for batch ``mode``.
+
+    ``"vmap"`` on an accelerator: 0 (the whole grid in one rollout: a batched chunk loop runs
+    until the slowest problem has its step, measured 1.49x slower on an H200 HVAT round);
+    otherwise (one problem, ``"map"``, a CPU vmap) :data:`AUTO_CHUNK`, so a step accepted in
+    the first chunk skips the rest of the grid. Any other value is returned unchanged.
+    """
+    if cfg.line_search_chunk != -1:
+        return cfg
+    gpu_vmap = mode == "vmap" and jax.default_backend() != "cpu"
+    return dataclasses.replace(cfg, line_search_chunk=0 if gpu_vmap else AUTO_CHUNK)
+
+
 def _chunk_size(cfg: PlannerConfig) -> int:
     J = _num_alphas(cfg)
-    return J if cfg.line_search_chunk <= 0 else min(cfg.line_search_chunk, J)
+    C = AUTO_CHUNK if cfg.line_search_chunk == -1 else cfg.line_search_chunk
+    return J if C <= 0 else min(C, J)
 
 
 def _search_sequential(forward, cost_old, X, U, cfg: PlannerConfig, dtype, active) -> _Trial:
@@ -314,13 +340,15 @@ def ilqr(dynamics_fn: DynamicsFn, cost_fn: CostFn, x0: jax.Array, U0: jax.Array,
             return active & (~s.trial.found) & (~s.small) & (s.mu <= cfg.mu_max)
 
         def body(s: _InnerCarry):
-            bp = backward_pass(lin, s.mu, cfg.regularization, cfg.scan_unroll)
+            bp = backward_pass(lin, s.mu, cfg.regularization, cfg.scan_unroll,
+                               cfg.riccati_precision)
             expected = -(bp.dv1 + bp.dv2)
             small = bp.ok & (expected <= tol * jnp.abs(c.cost))
             run = bp.ok & ~small
             forward = functools.partial(_closed_loop, dynamics_fn, dyn_params, cost_fn,
                                         cost_params, c.X, c.U, bp, dtype=dtype,
-                                        unroll=cfg.scan_unroll)
+                                        unroll=cfg.scan_unroll,
+                                        precision=cfg.riccati_precision)
             # Skipped when unbatched; under vmap it runs if any problem needs it (``run``
             # also gates the search's own loop). Not a lax.cond: see ``_run_if``.
             trial = _run_if(run, lambda: search(forward, c.cost, c.X, c.U, cfg, dtype, run),
@@ -368,6 +396,13 @@ def ilqr(dynamics_fn: DynamicsFn, cost_fn: CostFn, x0: jax.Array, U0: jax.Array,
     return c.X, c.U, info
 
 
+def resolve_batch_mode(mode: str) -> str:
+    """``"auto"`` -> ``"map"`` on a single CPU device, ``"vmap"`` elsewhere; others unchanged."""
+    if mode == "auto":
+        return "map" if (jax.default_backend() == "cpu" and jax.device_count() == 1) else "vmap"
+    return mode
+
+
 def batch_solver(fn: Callable, mode: str = "auto") -> Callable:
     """Maps ``fn(*args)`` over the leading axis of every arg, for a batch of planning problems.
 
@@ -380,8 +415,7 @@ def batch_solver(fn: Callable, mode: str = "auto") -> Callable:
     Returns:
       ``batched(*args)`` with outputs stacked on a leading batch axis in both modes.
     """
-    if mode == "auto":
-        mode = "map" if (jax.default_backend() == "cpu" and jax.device_count() == 1) else "vmap"
+    mode = resolve_batch_mode(mode)
     if mode == "vmap":
         return jax.vmap(fn)
     if mode != "map":

@@ -6,6 +6,7 @@ caller vmaps the whole solve.
 
 from __future__ import annotations
 
+import contextlib
 from typing import Any, Callable, NamedTuple
 
 import jax
@@ -99,12 +100,10 @@ def linearize(dynamics_fn: DynamicsFn, cost_fn: CostFn, dyn_params, cost_params,
 
     mode = resolve_jacobian(jacobian, f, X[0], U[0])
     jac_raw = {"forward": jax.jacfwd, "reverse": jax.jacrev}[mode](f, argnums=(0, 1))
-    if precision == "default":
-        jac = jac_raw
-    else:
-        def jac(x, u):
-            with jax.default_matmul_precision(precision):  # read when the dots are traced
-                return jac_raw(x, u)
+
+    def jac(x, u):
+        with matmul_precision(precision):  # read when the dots are traced
+            return jac_raw(x, u)
     if 0 < chunk < H:
         fx, fu = lax.map(lambda xu: jac(*xu), (X[:-1], U), batch_size=chunk)
     else:
@@ -171,8 +170,14 @@ def _spd_solve(A: jax.Array, B: jax.Array):
     return cho_solve((chol, True), B), jnp.all(jnp.isfinite(chol))
 
 
+def matmul_precision(precision: str):
+    """Context in which traced matmuls get ``precision`` (``"default"``: no change)."""
+    return contextlib.nullcontext() if precision == "default" else \
+        jax.default_matmul_precision(precision)
+
+
 def backward_pass(lin: Linearization, mu: jax.Array, regularization: str = "state",
-                  unroll: int = 1) -> BackwardResult:
+                  unroll: int = 1, precision: str = "default") -> BackwardResult:
     """Regularised Riccati recursion from ``t = H-1`` down to 0 (eqs. 9-12).
 
     ``"state"`` regularisation adds ``mu I`` to ``V'_xx`` inside ``Q_uu`` and ``Q_ux``, as in
@@ -184,8 +189,14 @@ def backward_pass(lin: Linearization, mu: jax.Array, regularization: str = "stat
 
     The Q blocks come from one product ``Z^T V' Z`` with ``Z = [f_x f_u]`` (two matmuls a step
     instead of six); the regulariser ``mu Z^T Z`` is formed for all steps outside the scan.
-    ``unroll`` is the scan's unroll factor (``PlannerConfig.scan_unroll``).
+    ``unroll`` is the scan's unroll factor (``PlannerConfig.scan_unroll``); ``precision``
+    the matmul precision of every product of the pass (``PlannerConfig.riccati_precision``).
     """
+    with matmul_precision(precision):  # read when the dots are traced, scan body included
+        return _backward_pass(lin, mu, regularization, unroll)
+
+
+def _backward_pass(lin: Linearization, mu, regularization: str, unroll: int) -> BackwardResult:
     H, n, m = lin.fu.shape
     dt = lin.lx.dtype
     Z = jnp.concatenate([lin.fx, lin.fu], axis=-1)  # [H, n, n+m]

@@ -115,6 +115,8 @@ def make_hvat_solver(cfg: Config, env, agent: Agent) -> Callable:
     what ``bench/profile_plan.py`` times on its own.
     """
     H = cfg.planner.horizon
+    mode = planner.resolve_batch_mode(cfg.planner.batch_mode)
+    pcfg = planner.resolve_line_search_chunk(cfg.planner, mode)
 
     def hvat_cost(goal, x, u, t_):
         return env.cost(x, u, goal)
@@ -127,11 +129,11 @@ def make_hvat_solver(cfg: Config, env, agent: Agent) -> Callable:
             _, U0 = planner.policy_rollout(dyn.predict, params,
                                            lambda pp, x, kk: policy_fn(pp, x, kk, goal),
                                            pol_params, x0, H, k)
-            X, U, info = planner.ilqr(dyn.predict, hvat_cost, x0, U0, cfg.planner,
+            X, U, info = planner.ilqr(dyn.predict, hvat_cost, x0, U0, pcfg,
                                       dyn_params=params, cost_params=goal)
             return X, jnp.clip(U, -1.0, 1.0), info
 
-        return planner.batch_solver(solve, cfg.planner.batch_mode)(
+        return planner.batch_solver(solve, mode)(
             s0, goals, jax.random.split(key, s0.shape[0]))
 
     return solve_batch
