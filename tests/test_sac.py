@@ -196,6 +196,31 @@ def test_value_loss_hand_computed_real_and_hvat():
     np.testing.assert_allclose(loss, np.mean(0.5 * (0.5 - v_hat) ** 2), rtol=1e-5)
 
 
+def test_value_loss_from_the_other_losses_outputs_equals_sampling_its_own():
+    """``update_step`` feeds the value loss the actor loss's sample (``q_pi``, ``log_pi``)
+    and the critic loss's ``min Q(s, a_data)``: for the same key that is the value loss that
+    samples by itself, in value and gradient, on real and HVAT rows."""
+    key = jax.random.PRNGKey(8)
+    b = _batch([0.5, -1.0, 0.2], [0.0, 0.0, 1.0], action=[0.9, -0.6, 0.1], hvat=[0.0, 1.0, 1.0])
+    actor, critic = _const_actor(0.2, -1.0), _linear_critic()
+    la = jnp.log(0.7)
+    _, aux_a = losses.actor_loss(actor, b, key, critic_params=critic, log_alpha=la,
+                                 networks=NETS)
+    _, aux_c = losses.critic_loss(critic, b, None, target_value_params=_const_value(1.0),
+                                  **CRITIC_CTX)
+    np.testing.assert_allclose(aux_c["q_data"], [0.9, -0.6, 0.1], atol=1e-6)  # min Q = a
+    targets = losses.PolicyTargets(aux_a["q_pi"], aux_a["log_pi"], aux_c["q_data"])
+    ctx = dict(actor_params=actor, critic_params=critic, log_alpha=la, networks=NETS)
+    for vp in (_const_value(0.5), NETS.value_init(jax.random.PRNGKey(1), OBS1)):
+        (l_own, _), g_own = jax.value_and_grad(losses.value_loss, has_aux=True)(
+            vp, b, key, **ctx)
+        (l_fed, _), g_fed = jax.value_and_grad(losses.value_loss, has_aux=True)(
+            vp, b, None, targets=targets, **ctx)
+        np.testing.assert_allclose(l_fed, l_own, rtol=1e-6)
+        jax.tree_util.tree_map(lambda x, y: np.testing.assert_allclose(x, y, rtol=1e-6,
+                                                                       atol=1e-7), g_fed, g_own)
+
+
 def test_actor_and_temperature_loss_hand_computed():
     # actor loss = mean(alpha log pi(a') - min Q(s, a')) = mean(2 log pi - a'), alpha = 2.
     key = jax.random.PRNGKey(4)

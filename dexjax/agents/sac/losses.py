@@ -70,25 +70,48 @@ def critic_loss(critic_params, batch: LossBatch, key, *, target_value_params,
     q = networks.critic(critic_params, batch.obs, batch.action)  # [B, 2]
     err2 = jnp.sum(0.5 * (q - q_hat[:, None]) ** 2, axis=-1)
     loss = _weighted_mean(batch.critic_weight, err2, batch.mask)
-    return loss, {"q1": jnp.mean(q[:, 0]), "q_target": jnp.mean(q_hat)}
+    # q_data: min Q(s, a_data) [B], eq. 22's second term, reused by the value loss.
+    return loss, {"q1": jnp.mean(q[:, 0]), "q_target": jnp.mean(q_hat),
+                  "q_data": sg(jnp.min(q, axis=-1))}
+
+
+class PolicyTargets(NamedTuple):
+    """What the value target needs, already computed by the other losses of the same step
+    (all ``[B]``, stop-gradient): ``q_pi = min Q(s, a')`` and ``log_pi = log pi(a'|s)`` for
+    the actor loss's sample ``a' ~ pi`` (its aux ``q_pi`` / ``log_pi``), ``q_data =
+    min Q(s, a_data)`` (the critic loss's aux ``q_data``; unused without HVAT rows)."""
+
+    q_pi: jax.Array
+    log_pi: jax.Array
+    q_data: jax.Array | None
 
 
 def value_loss(value_params, batch: LossBatch, key, *, actor_params, critic_params,
-               log_alpha, networks: Networks):
+               log_alpha, networks: Networks, targets: PolicyTargets | None = None):
     """Value loss: SAC-v1 target on real rows, eq. 22 on HVAT rows.
 
     Real: ``V_hat = min Q(s, a') - alpha log pi(a'|s)``, ``a' ~ pi``;
     HVAT: ``V_hat = 1/2 (min Q(s, a') + min Q(s, a_hvat)) - alpha log pi(a'|s)``.
     ``l = 1/2 (V(s) - V_hat)^2``.
+
+    ``targets``: the actor loss's sample and the critic loss's ``Q(s, a_data)`` of the same
+    step (``update_step``: one policy sample serves the value target and the policy loss, as
+    in the SAC-v1 reference implementation, and no network is run twice on the same input);
+    None samples ``a'`` here with ``key`` (same value as passing the actor loss's outputs
+    for that key).
     """
     alpha = jnp.exp(log_alpha)
-    mean, log_std = networks.actor(actor_params, batch.obs)
-    a_pi, log_pi = sample_tanh_gaussian(mean, log_std, key)
-    q_pi = jnp.min(networks.critic(critic_params, batch.obs, a_pi), axis=-1)
+    if targets is None:
+        mean, log_std = networks.actor(actor_params, batch.obs)
+        a_pi, log_pi = sample_tanh_gaussian(mean, log_std, key)
+        q_pi = jnp.min(networks.critic(critic_params, batch.obs, a_pi), axis=-1)
+        q_data = None if batch.hvat is None else jnp.min(
+            networks.critic(critic_params, batch.obs, batch.action), axis=-1)
+    else:
+        q_pi, log_pi, q_data = targets
     if batch.hvat is None:
         q_mix = q_pi
     else:
-        q_data = jnp.min(networks.critic(critic_params, batch.obs, batch.action), axis=-1)
         q_mix = jnp.where(batch.hvat > 0, 0.5 * (q_pi + q_data), q_pi)
     v_hat = sg(q_mix - alpha * log_pi)
     v = networks.value(value_params, batch.obs)
@@ -101,7 +124,8 @@ def actor_loss(actor_params, batch: LossBatch, key, *, critic_params, log_alpha,
     """Actor loss, eq. 28 with temperature: ``alpha log pi(a|s) - min Q(s, a)``, ``a`` from the
     reparameterised eq. 27, over the states of real and HVAT rows.
 
-    Returns aux ``log_pi`` ``[B]`` (stop-gradient) for the temperature loss.
+    Returns aux ``log_pi`` and ``q_pi = min Q(s, a)`` ``[B]`` (stop-gradient) for the
+    temperature and value losses.
     """
     alpha = sg(jnp.exp(log_alpha))
     mean, log_std = networks.actor(actor_params, batch.obs)
@@ -109,7 +133,7 @@ def actor_loss(actor_params, batch: LossBatch, key, *, critic_params, log_alpha,
     q = jnp.min(networks.critic(critic_params, batch.obs, a), axis=-1)
     loss = _weighted_mean(batch.mask, alpha * log_pi - q, batch.mask)
     entropy = -_weighted_mean(batch.mask, log_pi, batch.mask)
-    return loss, {"entropy": entropy, "log_pi": sg(log_pi)}
+    return loss, {"entropy": entropy, "log_pi": sg(log_pi), "q_pi": sg(q)}
 
 
 def temperature_loss(log_alpha, batch: LossBatch, key, *, log_pi, target_entropy: float):

@@ -180,18 +180,22 @@ def update_step(state: SACState, real: Transition, hvat: Transition | None, key:
     nets = make_networks(cfg.hidden_sizes, state.action_size)
     opt = make_optimizers(cfg)
     batch = make_loss_batch(state, real, hvat, hvat_valid)
-    k_value, k_actor = jax.random.split(key)
     grad = lambda f: jax.value_and_grad(f, has_aux=True)  # noqa: E731
 
     (l_c, aux_c), g_c = grad(losses.critic_loss)(
         state.critic_params, batch, None, target_value_params=state.target_value_params,
         networks=nets, reward_scale=cfg.reward_scale, discount=cfg.discount)
-    (l_v, aux_v), g_v = grad(losses.value_loss)(
-        state.value_params, batch, k_value, actor_params=state.actor_params,
-        critic_params=state.critic_params, log_alpha=state.log_alpha, networks=nets)
     (l_a, aux_a), g_a = grad(losses.actor_loss)(
-        state.actor_params, batch, k_actor, critic_params=state.critic_params,
+        state.actor_params, batch, key, critic_params=state.critic_params,
         log_alpha=state.log_alpha, networks=nets)
+    # One policy sample for the policy loss and the value target (SAC-v1 reference code);
+    # Q(s, a') and Q(s, a_data) come from the two losses above (all at the pre-step params).
+    targets = losses.PolicyTargets(q_pi=aux_a["q_pi"], log_pi=aux_a["log_pi"],
+                                   q_data=aux_c["q_data"])
+    (l_v, aux_v), g_v = grad(losses.value_loss)(
+        state.value_params, batch, None, actor_params=state.actor_params,
+        critic_params=state.critic_params, log_alpha=state.log_alpha, networks=nets,
+        targets=targets)
 
     def apply(tx, g, opt_state, params):
         updates, opt_state = tx.update(g, opt_state, params)
