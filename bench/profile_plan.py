@@ -150,6 +150,10 @@ VARIANTS = {
     "seq256c8": _v("sequential", 256, line_search_chunk=8),
     "par256tf": _v("parallel", 256, riccati_precision="default"),
     "seq1024tf": _v("sequential", 1024, line_search_chunk=8, riccati_precision="default"),
+    # CPU (the train step's map mode): the chunk of the sequential search
+    "cpu16c1": _v("sequential", 16, line_search_chunk=1),
+    "cpu16c4": _v("sequential", 16, line_search_chunk=4),
+    "cpu16c8": _v("sequential", 16, line_search_chunk=8),
 }
 
 
