@@ -139,10 +139,12 @@ class PlannerConfig:
     """Matmul precision of the LQR part of the solve: the Riccati backward pass and the
     feedback term ``K (x - X)`` of the line-search rollouts (the model keeps the default, see
     ``jacobian_precision``). Same choices as ``jacobian_precision``. ``"highest"`` (full fp32)
-    costs no measurable FLOPs (``n + m`` = 36 at most) and on a GPU, whose default f32 matmul
-    is TF32, it keeps the ``Q_uu`` factorisation and the expected decrease accurate: a TF32
-    Riccati pass fails and retries more often, which under ``vmap`` holds up the whole batch
-    (``bench/README.md``, session 7). No effect on CPU."""
+    costs no measurable FLOPs (``n + m`` = 36 at most). Why it is the default: on an H200,
+    whose default f32 matmul is TF32, a whole solve at fp32 ran 2.24x faster than at the
+    default (B4096, ``bench/README.md`` session 7); the hypothesis is that TF32 products in
+    the small Riccati recursion change which passes fail and which steps are accepted, and
+    under ``vmap`` each extra retry costs every problem a trip. This setting alone is not yet
+    measured on a GPU. No effect on CPU (measured: same costs, same times)."""
     scan_unroll: int = 1
     """``lax.scan`` unroll factor of the rollouts and the Riccati pass (1 = a loop; the horizon
     = straight-line code). No gain measured anywhere: CPU vmap B16 0.272 vs 0.274 s (3x the
