@@ -166,3 +166,24 @@ def test_target_uses_the_studys_hvat_variant():
     t = compare._target("reach", table)
     assert all(r["hvat_method"] == "hvat_sac" and r["ratio"] == 0.8 and not r["ratio_ok"]
                and r["ci_non_overlapping"] for r in t)
+
+
+def test_committed_results_md_regenerates_from_the_committed_studies(tmp_path):
+    """docs/RESULTS.md is generated: rebuilding it from the study folders it lists (and the
+    committed fig14 folder) gives the committed text byte for byte, device and wall-time lines
+    included (they come from each study's committed ``runs/<task>/<method>.json``)."""
+    import re
+
+    from experiments import report
+
+    committed = (ROOT / "docs" / "RESULTS.md").read_text()
+    names = re.findall(r"^\d+\. `\.\./experiments/results/([^`]+)`$", committed, re.M)
+    assert names, "RESULTS.md lists no study"
+    res = tmp_path / "experiments" / "results"
+    res.mkdir(parents=True)
+    for n in names + ["fig14"]:  # same relative paths as from docs/
+        (res / n).symlink_to(ROOT / "experiments" / "results" / n)
+    text = report.build_many([res / n for n in names], res / "fig14",
+                             tmp_path / "docs" / "RESULTS.md")
+    assert "Device(s): ?" not in text
+    assert text == committed
