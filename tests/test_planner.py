@@ -479,9 +479,8 @@ def test_auto_line_search_chunk(monkeypatch):
 
     auto = PlannerConfig()
     assert auto.line_search_chunk == -1
-    for mode in ("map", "vmap"):
-        assert planner.resolve_line_search_chunk(auto, mode).line_search_chunk == 8  # CPU
-    assert planner.resolve_line_search_chunk(auto, "map").line_search_chunk == 8
+    for mode in ("map", "vmap"):  # this CPU backend
+        assert planner.resolve_line_search_chunk(auto, mode).line_search_chunk == 8
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
     assert planner.resolve_line_search_chunk(auto, "vmap").line_search_chunk == 0
     assert planner.resolve_line_search_chunk(auto, "map").line_search_chunk == 8
