@@ -9,8 +9,10 @@ Same model, cost and sizes as ``bench/bench_ilqr.py`` (MLP 24+4 -> 256 -> 256 ->
   (chunk 5 and whole horizon), ``backward_pass``, the 8-alpha closed-loop search, one rollout;
 * whole solves: linearisation chunk, ``scan_unroll`` (1 vs the horizon) and
   ``jax.default_matmul_precision`` (``highest`` = full
-  fp32, ``tensorfloat32``, ``bfloat16``, and the backend default), with the mean final cost
-  and its relative difference to the fp32 solve, so "where is TF32 safe" is a measurement.
+  fp32, ``tensorfloat32``, ``bfloat16``, and the backend default) for the whole solve, the
+  model alone or the LQR part alone (``PlannerConfig.riccati_precision``), with the mean final
+  cost, its relative difference to the all-fp32 solve and the backward-pass counts, so "where
+  is TF32 safe" is a measurement.
 
 Each row is printed as one JSON line as soon as it is measured (a device call that runs out of
 time keeps what it printed) and all rows go to ``<out>/ilqr_sweep.json``.
@@ -86,7 +88,8 @@ _MODELS = {"": mlp, "tensorfloat32": _model_at("tensorfloat32"),
 
 
 def solve_row(X0, U0, G, p, *, chunk: int, precision: str | None, iters: int = ITERS,
-              model_precision: str = "", unroll: int = 1, riccati: str = "highest") -> dict:
+              model_precision: str = "", unroll: int = 1,
+              riccati: str = PlannerConfig.riccati_precision) -> dict:
     """One whole solve. ``precision``: ``jax.default_matmul_precision`` around everything
     (``None``: the backend default); ``model_precision``: the MLP's own matmuls;
     ``riccati``: ``PlannerConfig.riccati_precision`` (backward pass + feedback term)."""
@@ -154,12 +157,10 @@ def main(argv=None) -> int:
             (0, None, "", HOR, "highest"), (0, None, "tensorfloat32", 1, "highest")]:
         r = solve_row(X0, U0, G, p, chunk=chunk, precision=prec, model_precision=mprec,
                       unroll=unroll, riccati=ric)
-        if ref is None:
-            ref = r["final_costs"]
-        if ref is not None:
-            rel = np.abs(r["final_costs"] - ref) / np.maximum(np.abs(ref), 1e-12)
-            r["median_rel_cost_diff_vs_highest"] = float(np.median(rel))
-            r["p95_rel_cost_diff_vs_highest"] = float(np.percentile(rel, 95))
+        ref = r["final_costs"] if ref is None else ref
+        rel = np.abs(r["final_costs"] - ref) / np.maximum(np.abs(ref), 1e-12)
+        r["median_rel_cost_diff_vs_highest"] = float(np.median(rel))
+        r["p95_rel_cost_diff_vs_highest"] = float(np.percentile(rel, 95))
         emit(r)
     emit(solve_row(X0, U0, G, p, chunk=0, precision=None, iters=1))
     out = Path(args.out)
