@@ -1,0 +1,112 @@
+"""A/B of the SAC update's layout choices (issue 8): ``python -m bench.sac_variants [--g G]
+[--rounds R] [--out DIR]``. Not part of ``make bench``.
+
+Same step and sizes as ``bench/bench_sac.py`` (plain, B256, 256x256, obs 30, act 6, minibatch
+sampled on device), G fused updates a call, the variants timed in interleaved rounds in one
+process and compared by their medians:
+
+* ``separate``: the twin critic as two MLPs (``nets.TwinQNetwork``, the library's layout);
+* ``stacked``: the two heads as one ``nn.vmap``-ed MLP, parameters ``[2, ...]``: every critic
+  matmul becomes one batched matmul of both heads (half the kernels of the critic's forward
+  and backward passes; the question is whether that pays on a GPU, where a B256 update is a
+  chain of small kernels, and what it costs on CPU);
+* ``*_bf16``: the same under ``jax.default_matmul_precision("bfloat16")``.
+
+Rows are printed as JSON lines and written to ``<out>/sac_variants.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import time
+from pathlib import Path
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from bench import bench_sac
+from dexjax import nets
+from dexjax.agents import sac
+from dexjax.config import SACConfig
+
+
+class StackedTwinQ(nn.Module):
+    """Twin Q as one ``nn.vmap``-ed MLP: ``(obs [..., o], action [..., a]) -> [..., 2]``."""
+
+    hidden_sizes: tuple = (256, 256)
+
+    @nn.compact
+    def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
+        x = jnp.concatenate([obs, action], axis=-1)
+        heads = nn.vmap(nets.MLP, variable_axes={"params": 0}, split_rngs={"params": True},
+                        in_axes=None, out_axes=-1, axis_size=2)
+        return heads(tuple(self.hidden_sizes) + (1,), name="q")(x)[..., 0, :]
+
+
+def _variant(layout: str, precision: str | None, g: int, key):
+    """(jitted fused update, its initial state) with ``nets.TwinQNetwork`` swapped while the
+    state is initialised and the update traced (restored afterwards)."""
+    library = nets.TwinQNetwork
+    nets.TwinQNetwork = StackedTwinQ if layout == "stacked" else library
+    ctx = jax.default_matmul_precision(precision) if precision else contextlib.nullcontext()
+    try:
+        with ctx:
+            state = sac.init(key, SACConfig(), bench_sac.OBS, bench_sac.ACT)
+            fn = bench_sac._ours(g, 0.0)
+            lowered = fn.lower(state, key, *_BUFS)
+            compiled = lowered.compile()
+    finally:
+        nets.TwinQNetwork = library
+    return compiled, state
+
+
+_BUFS: tuple = ()
+
+
+def main(argv=None) -> list[dict]:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    on_gpu = jax.default_backend() == "gpu"
+    p.add_argument("--g", type=int, default=1000 if on_gpu else 50)
+    p.add_argument("--rounds", type=int, default=7)
+    p.add_argument("--capacity", type=int, default=1_000_000 if on_gpu else 100_000)
+    p.add_argument("--variants", default="separate,stacked,separate_bf16,stacked_bf16")
+    p.add_argument("--out", default=None)
+    args = p.parse_args(argv)
+    global _BUFS
+    k_real, k_init, k_run = jax.random.split(jax.random.PRNGKey(0), 3)
+    buf = bench_sac._filled_buffer(k_real, args.capacity)
+    _BUFS = (buf, buf)
+    fns = {}
+    for v in args.variants.split(","):
+        layout, _, prec = v.partition("_")
+        fn, st = _variant(layout, {"bf16": "bfloat16"}.get(prec), args.g, k_init)
+        jax.block_until_ready(fn(st, k_run, *_BUFS))  # warm-up
+        fns[v] = (fn, st)
+    times = {v: [] for v in fns}
+    for _ in range(args.rounds):
+        for v, (fn, st) in fns.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(st, k_run, *_BUFS))
+            times[v].append(time.perf_counter() - t0)
+    base = float(np.median(times[next(iter(times))]))
+    rows = []
+    for v, ts in times.items():
+        med = float(np.median(ts))
+        r = {"variant": v, "g": args.g, "median_s": med, "updates_per_s": args.g / med,
+             "vs_first": base / med, "final_critic_loss": float(fns[v][0](
+                 fns[v][1], k_run, *_BUFS)[1]),
+             "device": jax.devices()[0].device_kind, "rounds": args.rounds}
+        print(json.dumps(r), flush=True)
+        rows.append(r)
+    if args.out:
+        Path(args.out).mkdir(parents=True, exist_ok=True)
+        (Path(args.out) / "sac_variants.json").write_text(json.dumps(rows, indent=1))
+    return rows
+
+
+if __name__ == "__main__":
+    main()
