@@ -432,10 +432,16 @@ def main(argv=None) -> dict:
     p.add_argument("--checkpoint", action="store_true",
                    help="checkpoint the final state of off-policy pieces (for fig14 --run-dir)")
     p.add_argument("--aggregate-only", action="store_true", help="no training; tables + plots")
+    p.add_argument("--train-only", action="store_true",
+                   help="train the missing pieces, then stop: no oracle, tables or plots (for "
+                        "a device call that must not spend its time on the oracle; aggregate "
+                        "later with --aggregate-only)")
     args = p.parse_args(argv)
     args.argv = argv
     if args.tiny and args.gpu_sized:
         p.error("--tiny and --gpu-sized exclude each other")
+    if args.train_only and args.aggregate_only:
+        p.error("--train-only and --aggregate-only exclude each other")
     budget = TINY if args.tiny else GPU if args.gpu_sized else DEFAULT
     if args.eval_interval is not None:
         if args.eval_interval <= 0:
@@ -461,6 +467,8 @@ def main(argv=None) -> dict:
     if not args.aggregate_only:
         for t, m in todo:
             run_piece(t, m, args, budget, out)
+    if args.train_only:
+        return {}
     results = {}
     for t in tasks:
         results[t] = aggregate(t, methods, args, budget, out)

@@ -187,3 +187,25 @@ def test_committed_results_md_regenerates_from_the_committed_studies(tmp_path):
                              tmp_path / "docs" / "RESULTS.md")
     assert "Device(s): ?" not in text
     assert text == committed
+
+
+def test_compare_train_only_skips_the_oracle_and_tables(tmp_path, monkeypatch):
+    """``--train-only`` trains the pieces and returns before any oracle or table (a device call
+    must not spend its time on the oracle); combined with ``--aggregate-only`` it is an error."""
+    from experiments import compare
+
+    trained = []
+    monkeypatch.setattr(compare, "run_piece", lambda t, m, *a: trained.append((t, m)))
+
+    def no(*a, **k):
+        raise AssertionError("aggregation ran under --train-only")
+
+    monkeypatch.setattr(compare, "aggregate", no)
+    monkeypatch.setattr(compare, "oracle_for", no)
+    out = tmp_path / "c"
+    assert compare.main(["--tiny", "--tasks", "reach", "--methods", "sac,hvat_sac",
+                         "--train-only", "--out", str(out)]) == {}
+    assert trained == [("reach", "sac"), ("reach", "hvat_sac")]
+    assert not (out / "compare.md").exists()
+    with pytest.raises(SystemExit):
+        compare.main(["--tiny", "--train-only", "--aggregate-only", "--out", str(out)])
