@@ -5,12 +5,13 @@ Same step and sizes as ``bench/bench_sac.py`` (plain, B256, 256x256, obs 30, act
 sampled on device), G fused updates a call, the variants timed in interleaved rounds in one
 process and compared by their medians:
 
-* ``separate``: the twin critic as two MLPs (``nets.TwinQNetwork``, the library's layout);
-* ``stacked``: the two heads as one ``nn.vmap``-ed MLP, parameters ``[2, ...]``: every critic
-  matmul becomes one batched matmul of both heads (half the kernels of the critic's forward
-  and backward passes; the question is whether that pays on a GPU, where a B256 update is a
-  chain of small kernels, and what it costs on CPU);
-* ``*_bf16``: the same under ``jax.default_matmul_precision("bfloat16")``.
+* ``separate``: the twin critic as two MLPs (the library's layout until session 8);
+* ``stacked``: the two heads as one ``nn.vmap``-ed MLP, parameters ``[2, ...]``
+  (``nets.TwinQNetwork`` since session 8): every critic matmul becomes one batched matmul of
+  both heads (half the kernels of the critic's forward and backward passes). Session 8, H100:
+  1.13x / 1.12x over ``separate`` in two runs; 2-core CPU 0.94-0.98x;
+* ``*_bf16``: the same under ``jax.default_matmul_precision("bfloat16")`` (on the H100
+  identical results and times to the default: f32 matmuls already run as TF32 there).
 
 Rows are printed as JSON lines and written to ``<out>/sac_variants.json``.
 """
@@ -34,24 +35,24 @@ from dexjax.agents import sac
 from dexjax.config import SACConfig
 
 
-class StackedTwinQ(nn.Module):
-    """Twin Q as one ``nn.vmap``-ed MLP: ``(obs [..., o], action [..., a]) -> [..., 2]``."""
+class SeparateTwinQ(nn.Module):
+    """Twin Q as two MLPs ``q0``, ``q1``: ``(obs [..., o], action [..., a]) -> [..., 2]``."""
 
     hidden_sizes: tuple = (256, 256)
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
         x = jnp.concatenate([obs, action], axis=-1)
-        heads = nn.vmap(nets.MLP, variable_axes={"params": 0}, split_rngs={"params": True},
-                        in_axes=None, out_axes=-1, axis_size=2)
-        return heads(tuple(self.hidden_sizes) + (1,), name="q")(x)[..., 0, :]
+        qs = [nets.MLP(tuple(self.hidden_sizes) + (1,), name=f"q{i}")(x)[..., 0]
+              for i in range(2)]
+        return jnp.stack(qs, axis=-1)
 
 
 def _variant(layout: str, precision: str | None, g: int, key):
     """(jitted fused update, its initial state) with ``nets.TwinQNetwork`` swapped while the
     state is initialised and the update traced (restored afterwards)."""
     library = nets.TwinQNetwork
-    nets.TwinQNetwork = StackedTwinQ if layout == "stacked" else library
+    nets.TwinQNetwork = SeparateTwinQ if layout == "separate" else library
     ctx = jax.default_matmul_precision(precision) if precision else contextlib.nullcontext()
     try:
         with ctx:

@@ -143,8 +143,10 @@ class PlannerConfig:
     whose default f32 matmul is TF32, a whole solve at fp32 ran 2.24x faster than at the
     default (B4096, ``bench/README.md`` session 7); the hypothesis is that TF32 products in
     the small Riccati recursion change which passes fail and which steps are accepted, and
-    under ``vmap`` each extra retry costs every problem a trip. This setting alone is not yet
-    measured on a GPU. No effect on CPU (measured: same costs, same times)."""
+    under ``vmap`` each extra retry costs every problem a trip. Measured alone on an H100
+    (session 8, an HVAT round of 256 problems): sequential search (the default) 1.07x faster
+    at fp32, parallel search 0.92x (set ``"default"`` there). No effect on CPU (measured: same
+    costs, same times)."""
     scan_unroll: int = 1
     """``lax.scan`` unroll factor of the rollouts and the Riccati pass (1 = a loop; the horizon
     = straight-line code). No gain measured anywhere: CPU vmap B16 0.272 vs 0.274 s (3x the

@@ -56,15 +56,23 @@ class TanhGaussianActor(nn.Module):
 
 
 class TwinQNetwork(nn.Module):
-    """CriticNet (twin Q): ``(obs [..., obs], action [..., act])`` -> ``[..., 2]``."""
+    """CriticNet (twin Q): ``(obs [..., obs], action [..., act])`` -> ``[..., 2]``.
+
+    The two heads are one ``nn.vmap``-ed MLP: parameters ``params["q"]["dense_i"]`` carry a
+    leading head axis of 2 (``kernel [2, in, out]``, ``bias [2, out]``; head ``k`` is index
+    ``k``, independently initialised), so each critic matmul is one batched matmul of both
+    heads. On an H100 that made the whole SAC update 1.12x faster than two separate MLPs
+    (``bench/sac_variants.py``, B256, 256x256; on the 2-core CPU 0.94-0.98x).
+    """
 
     hidden_sizes: Sequence[int] = (256, 256)
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
         x = jnp.concatenate([obs, action], axis=-1)
-        qs = [MLP(tuple(self.hidden_sizes) + (1,), name=f"q{i}")(x)[..., 0] for i in range(2)]
-        return jnp.stack(qs, axis=-1)
+        heads = nn.vmap(MLP, variable_axes={"params": 0}, split_rngs={"params": True},
+                        in_axes=None, out_axes=-1, axis_size=2)
+        return heads(tuple(self.hidden_sizes) + (1,), name="q")(x)[..., 0, :]
 
 
 class ValueNetwork(nn.Module):

@@ -41,3 +41,24 @@ def test_summarize_trace_counts_what_ran():
 def test_cli_rejects_unknown_variants():
     with pytest.raises(SystemExit):
         profile_plan.main(["run", "--variants", "seq256,warp9"])
+
+
+def test_sac_variants_ab_runs_both_layouts_and_restores_the_library(tmp_path):
+    """``bench.sac_variants`` times the two twin-critic layouts (one row each, finite losses,
+    JSON written) and leaves ``nets.TwinQNetwork`` as it found it."""
+    import json
+
+    from bench import sac_variants
+    from dexjax import nets
+
+    library = nets.TwinQNetwork
+    rows = sac_variants.main(["--g", "2", "--rounds", "1", "--capacity", "512",
+                              "--variants", "separate,stacked", "--out", str(tmp_path)])
+    assert nets.TwinQNetwork is library
+    assert [r["variant"] for r in rows] == ["separate", "stacked"]
+    for r in rows:
+        assert r["updates_per_s"] > 0 and jnp.isfinite(r["final_critic_loss"])
+    assert rows[0]["final_critic_loss"] != rows[1]["final_critic_loss"]  # different inits
+    assert len(json.loads((tmp_path / "sac_variants.json").read_text())) == 2
+    _, st = sac_variants._variant("separate", None, 1, jax.random.PRNGKey(0))
+    assert set(st.critic_params["params"]) == {"q0", "q1"}

@@ -23,13 +23,18 @@ def _zero(params):
     return jax.tree_util.tree_map(jnp.zeros_like, params)
 
 
-def _set(params, path, value):
-    """Returns params with the leaf at ``path`` (tuple of keys under 'params') set."""
+def _set(params, path, value, head=None):
+    """Returns params with the leaf at ``path`` (tuple of keys under 'params') set; ``head``:
+    only that index of the leaf's leading axis (the twin critic's stacked heads)."""
     p = jax.tree_util.tree_map(lambda x: x, params)  # copy of the nested dicts
     node = p["params"]
     for k in path[:-1]:
         node = node[k]
-    node[path[-1]] = jnp.asarray(value, jnp.float32).reshape(node[path[-1]].shape)
+    leaf = node[path[-1]]
+    if head is None:
+        node[path[-1]] = jnp.asarray(value, jnp.float32).reshape(leaf.shape)
+    else:
+        node[path[-1]] = leaf.at[head].set(jnp.asarray(value, jnp.float32).reshape(leaf.shape[1:]))
     return p
 
 
@@ -41,8 +46,8 @@ OBS1, ACT1 = jnp.zeros((1, 1)), jnp.zeros((1, 1))
 def _const_critic(q1, q2):
     """Q1 = q1, Q2 = q2 everywhere: all weights 0, final biases q1, q2."""
     p = _zero(NETS.critic_init(jax.random.PRNGKey(0), OBS1, ACT1))
-    p = _set(p, ("q0", "dense_1", "bias"), [q1])
-    return _set(p, ("q1", "dense_1", "bias"), [q2])
+    p = _set(p, ("q", "dense_1", "bias"), [q1], head=0)
+    return _set(p, ("q", "dense_1", "bias"), [q2], head=1)
 
 
 def _linear_critic():
@@ -52,11 +57,11 @@ def _linear_critic():
     Q1 = 1*h0 - 10 = a, Q2 = 1*h0 - 9 = a + 1.
     """
     p = _zero(NETS.critic_init(jax.random.PRNGKey(0), OBS1, ACT1))
-    for head, b2 in (("q0", -10.0), ("q1", -9.0)):
-        p = _set(p, (head, "dense_0", "kernel"), [[0.0, 0.0], [1.0, 0.0]])
-        p = _set(p, (head, "dense_0", "bias"), [10.0, 0.0])
-        p = _set(p, (head, "dense_1", "kernel"), [[1.0], [0.0]])
-        p = _set(p, (head, "dense_1", "bias"), [b2])
+    for head, b2 in ((0, -10.0), (1, -9.0)):
+        p = _set(p, ("q", "dense_0", "kernel"), [[0.0, 0.0], [1.0, 0.0]], head=head)
+        p = _set(p, ("q", "dense_0", "bias"), [10.0, 0.0], head=head)
+        p = _set(p, ("q", "dense_1", "kernel"), [[1.0], [0.0]], head=head)
+        p = _set(p, ("q", "dense_1", "bias"), [b2], head=head)
     return p
 
 
@@ -441,3 +446,23 @@ def test_hvat_needs_no_more_samples():
     first = lambda rs: next((i for i, r in enumerate(rs) if r > THRESHOLD), len(rs))  # noqa
     print("plain", plain, "hvat", hvat)
     assert first(hvat) <= first(plain) < len(plain)
+
+
+def test_twin_critic_heads_are_two_independent_mlps():
+    """The stacked twin critic equals two separately applied MLPs with its sliced parameters,
+    and its two heads are initialised differently (split RNG per head)."""
+    from dexjax import nets
+
+    net = nets.TwinQNetwork(hidden_sizes=(8, 8))
+    obs, act = jax.random.normal(jax.random.PRNGKey(1), (5, 3)), jnp.ones((5, 2)) * 0.3
+    params = net.init(jax.random.PRNGKey(0), obs, act)
+    q = net.apply(params, obs, act)
+    assert q.shape == (5, 2)
+    mlp = nets.MLP((8, 8, 1))
+    x = jnp.concatenate([obs, act], -1)
+    for k in range(2):
+        pk = jax.tree_util.tree_map(lambda a, k=k: a[k], params["params"]["q"])
+        np.testing.assert_allclose(q[:, k], mlp.apply({"params": pk}, x)[:, 0], rtol=1e-5,
+                                   atol=1e-6)
+    k0 = params["params"]["q"]["dense_0"]["kernel"]
+    assert k0.shape == (2, 5, 8) and not np.allclose(k0[0], k0[1])
