@@ -62,8 +62,8 @@ class TwinQNetwork(nn.Module):
     leading head axis of 2 (``kernel [2, in, out]``, ``bias [2, out]``; head ``k`` is index
     ``k``, independently initialised), so each critic matmul is one batched matmul of both
     heads. On an H100 that made the whole SAC update 1.12x faster than two separate MLPs
-    (``bench/sac_variants.py``, B256, 256x256; on the 2-core CPU 0.96x). Checkpoints of runs
-    made before this layout (heads ``q0``, ``q1``) do not restore onto it.
+    (``bench/sac_variants.py``, B256, 256x256; on the 2-core CPU 0.96x). Runs checkpointed
+    before this layout (session 8) have a different critic tree (heads ``q0``, ``q1``).
     """
 
     hidden_sizes: Sequence[int] = (256, 256)
