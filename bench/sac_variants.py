@@ -48,9 +48,10 @@ class SeparateTwinQ(nn.Module):
         return jnp.stack(qs, axis=-1)
 
 
-def _variant(layout: str, precision: str | None, g: int, key):
-    """(jitted fused update, its initial state) with ``nets.TwinQNetwork`` swapped while the
-    state is initialised and the update traced (restored afterwards)."""
+def _variant(layout: str, precision: str | None, g: int, key, bufs: tuple):
+    """(compiled fused update, its initial state) with ``nets.TwinQNetwork`` swapped while the
+    state is initialised and the update traced for ``(state, key, *bufs)`` (restored
+    afterwards)."""
     library = nets.TwinQNetwork
     nets.TwinQNetwork = SeparateTwinQ if layout == "separate" else library
     ctx = jax.default_matmul_precision(precision) if precision else contextlib.nullcontext()
@@ -58,14 +59,11 @@ def _variant(layout: str, precision: str | None, g: int, key):
         with ctx:
             state = sac.init(key, SACConfig(), bench_sac.OBS, bench_sac.ACT)
             fn = bench_sac._ours(g, 0.0)
-            lowered = fn.lower(state, key, *_BUFS)
-            compiled = lowered.compile()
+            compiled = fn.lower(state, key, *bufs).compile()
     finally:
         nets.TwinQNetwork = library
     return compiled, state
 
-
-_BUFS: tuple = ()
 
 
 def main(argv=None) -> list[dict]:
@@ -77,29 +75,27 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--variants", default="separate,stacked,separate_bf16,stacked_bf16")
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
-    global _BUFS
     k_real, k_init, k_run = jax.random.split(jax.random.PRNGKey(0), 3)
     buf = bench_sac._filled_buffer(k_real, args.capacity)
-    _BUFS = (buf, buf)
-    fns = {}
+    bufs = (buf, buf)
+    fns, losses = {}, {}
     for v in args.variants.split(","):
         layout, _, prec = v.partition("_")
-        fn, st = _variant(layout, {"bf16": "bfloat16"}.get(prec), args.g, k_init)
-        jax.block_until_ready(fn(st, k_run, *_BUFS))  # warm-up
+        fn, st = _variant(layout, {"bf16": "bfloat16"}.get(prec), args.g, k_init, bufs)
+        losses[v] = float(jax.block_until_ready(fn(st, k_run, *bufs))[1])  # warm-up
         fns[v] = (fn, st)
     times = {v: [] for v in fns}
     for _ in range(args.rounds):
         for v, (fn, st) in fns.items():
             t0 = time.perf_counter()
-            jax.block_until_ready(fn(st, k_run, *_BUFS))
+            jax.block_until_ready(fn(st, k_run, *bufs))
             times[v].append(time.perf_counter() - t0)
     base = float(np.median(times[next(iter(times))]))
     rows = []
     for v, ts in times.items():
         med = float(np.median(ts))
         r = {"variant": v, "g": args.g, "median_s": med, "updates_per_s": args.g / med,
-             "vs_first": base / med, "final_critic_loss": float(fns[v][0](
-                 fns[v][1], k_run, *_BUFS)[1]),
+             "vs_first": base / med, "final_critic_loss": losses[v],
              "device": jax.devices()[0].device_kind, "rounds": args.rounds}
         print(json.dumps(r), flush=True)
         rows.append(r)

@@ -60,5 +60,8 @@ def test_sac_variants_ab_runs_both_layouts_and_restores_the_library(tmp_path):
         assert r["updates_per_s"] > 0 and jnp.isfinite(r["final_critic_loss"])
     assert rows[0]["final_critic_loss"] != rows[1]["final_critic_loss"]  # different inits
     assert len(json.loads((tmp_path / "sac_variants.json").read_text())) == 2
-    _, st = sac_variants._variant("separate", None, 1, jax.random.PRNGKey(0))
+    from bench import bench_sac
+
+    buf = bench_sac._filled_buffer(jax.random.PRNGKey(1), 512)
+    _, st = sac_variants._variant("separate", None, 1, jax.random.PRNGKey(0), (buf, buf))
     assert set(st.critic_params["params"]) == {"q0", "q1"}
