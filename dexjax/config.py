@@ -278,6 +278,11 @@ class TrainConfig:
     """Algorithm: ``"sac"`` (improved SAC), ``"ddpg"`` or ``"ppo"``."""
     hvat: bool = True
     """Generate and learn from HVAT data; False gives the plain-SAC ablation."""
+    hvat_dynamics: str = "model"
+    """What the HVAT planner plans on: ``"model"`` (the learned GAN ensemble, the paper's
+    method) or ``"true"`` (the MJX simulator itself, ``HandEnv.true_model_step``, confidence
+    1 and no model rounds): a diagnostic upper bound on what planned data can give when the
+    model is perfect. Needs ``env.impl="jax"`` (differentiated with ``jax.jacfwd``)."""
     seed: int = 0
     """Root PRNG seed."""
     num_seeds: int = 1
@@ -454,6 +459,10 @@ class Config:
                              f"(train.plan_batch * planner.horizon = {t.plan_batch * p.horizon})")
 
         _choice("train.agent", t.agent, AGENTS)
+        _choice("train.hvat_dynamics", t.hvat_dynamics, ("model", "true"))
+        if t.hvat and t.hvat_dynamics == "true" and e.impl != "jax":
+            raise ValueError("train.hvat_dynamics='true' differentiates the simulator and needs "
+                             f"env.impl='jax', got env.impl={e.impl!r}")
         if t.hvat and t.agent != "sac":
             raise ValueError(f"train.hvat=True needs train.agent='sac', got agent={t.agent!r}")
         if t.seed < 0:

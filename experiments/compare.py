@@ -90,6 +90,11 @@ METHODS: dict[str, dict] = {
     # them (cpu-small: 64, 10, 5), to see whether the shrunken model/planner explain a null
     # result. Affordable on CPU since the polar layers are computed folded.
     "hvat_sac_paper_planner": {"train.agent": "sac", "train.hvat": True},
+    # Not one of the paper's methods: HVAT-SAC whose planner runs on the MJX simulator itself
+    # instead of the learned ensemble (confidence 1, no model rounds), to separate what
+    # planned data can give from what model error takes away.
+    "hvat_sac_true_dynamics": {"train.agent": "sac", "train.hvat": True,
+                               "train.hvat_dynamics": "true"},
 }
 DENSE = "hvat_sac_dense"
 PAPER_PLANNER = "hvat_sac_paper_planner"
@@ -102,7 +107,8 @@ LABELS = {"hvat_sac": "HVAT-SAC (ours)", "sac": "SAC", "ppo": "PPO", "ddpg": "DD
           "a2c": "A2C", "pg": "PG", "hvat_sac_no_gan": "HVAT-SAC, GAN off (chi=0)",
           "hvat_sac_no_conf": "HVAT-SAC, confidence weighting off",
           "hvat_sac_dense": "HVAT-SAC, 4x planning, 50% HVAT batches",
-          "hvat_sac_paper_planner": "HVAT-SAC, paper-sized model and planner"}
+          "hvat_sac_paper_planner": "HVAT-SAC, paper-sized model and planner",
+          "hvat_sac_true_dynamics": "HVAT-SAC, planning on the true simulator"}
 ABLATION_LABELS = {**LABELS, "sac": "HVAT off (plain SAC)"}
 
 

@@ -51,6 +51,8 @@ def test_frozen():
     ({"planner.mu_max": 0.01}, "planner.mu_max"),
     ({"sac.discount": 1.0}, "sac.discount"),
     ({"dynamics.ensemble_size": 1}, "dynamics.ensemble_size"),
+    ({"train.hvat_dynamics": "oracle"}, "train.hvat_dynamics"),
+    ({"train.hvat_dynamics": "true", "env.impl": "warp"}, "train.hvat_dynamics"),
 ])
 def test_bad_values_name_the_field(override, field):
     with pytest.raises(ValueError, match=field.replace(".", r"\.")):

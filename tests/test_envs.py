@@ -265,6 +265,30 @@ def test_physics_dynamics_matches_step_and_jacobian_is_finite():
     assert np.all(np.isfinite(jx)) and np.all(np.isfinite(ju)) and np.abs(ju).max() > 0
 
 
+@pytest.mark.parametrize("task", E.TASKS)
+def test_true_model_step_reproduces_env_step(task):
+    # The simulator as a model of s (train.hvat_dynamics="true"): from s_t alone (the physics
+    # state rebuilt by hand.x_from_s), one step under a_t must give env.step's s_{t+1}.
+    env = E.make(task, episode_length=50, sim_substeps=2)
+    T = 12
+    acts = jax.random.uniform(jax.random.PRNGKey(1), (T, 6), minval=-1.0, maxval=1.0)
+
+    def body(st, a):
+        nxt = env.step(st, a)
+        return nxt, (st.s, env.physics_state(st), nxt.s)
+
+    _, (s, x, s_next) = jax.jit(lambda st: jax.lax.scan(body, st, acts))(
+        env.reset(jax.random.PRNGKey(0)))
+    nqv = env.hand.mj_model.nq + env.hand.mj_model.nv
+    x_rebuilt = jax.vmap(env.hand.x_from_s)(s)
+    np.testing.assert_allclose(x_rebuilt[:, :nqv], x[:, :nqv], atol=1e-5)
+    assert np.all(np.asarray(x_rebuilt[:, nqv:]) == 0.0)  # no warm start in s
+    pred = jax.jit(jax.vmap(lambda a, b: env.true_model_step((), a, b)))(s, acts)
+    # 1e-4: a contact step may differ by the solver's residual from the warm start s omits.
+    np.testing.assert_allclose(pred, s_next, atol=1e-4)
+    assert float(jnp.abs(s_next - s).max()) > 1e-2  # the states do move
+
+
 # ---------------------------------------------------------------------- brax, render
 def test_brax_interface():
     from dexjax.envs.brax_compat import BraxEnv

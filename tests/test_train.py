@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 import dexjax
+from dexjax import planner
 from dexjax.config import Config
 from dexjax.envs.wrappers import AutoReset
 from dexjax.train import step as step_lib
@@ -97,6 +98,45 @@ def test_hvat_writes_finite_confident_transitions(built):
     assert np.isfinite(conf).all() and (conf >= 0).all() and (conf <= 1).all()
     assert np.isfinite(np.asarray(hv.data.obs[0, :size])).all()
     assert float(np.asarray(m["hvat/rounds"]).sum()) > 0
+
+
+def test_hvat_solver_on_the_true_simulator_lowers_cost():
+    # train.hvat_dynamics="true": the planning solve the train step calls, run on the
+    # simulator itself; its plan must be the simulator's rollout of its controls and must
+    # lower the cost of the policy's initial trajectory.
+    cfg = tiny(**{"train.hvat_dynamics": "true", "planner.max_iterations": 3})
+    env = dexjax.envs.make(cfg.env.task, cfg=cfg.env)
+    agent = step_lib.make_agent(cfg, env.observation_size, env.action_size)
+    k_reset, k_goal, k_agent, k_solve = jax.random.split(jax.random.key(0), 4)
+    s0 = jax.vmap(env.reset)(jax.random.split(k_reset, 2)).s
+    goals = jax.vmap(env.sample_goal)(jax.random.split(k_goal, 2))
+    pol = agent.policy_params(agent.init(k_agent))
+    solve = jax.jit(step_lib.make_hvat_solver(cfg, env, agent, env.true_model_step))
+    X, U, info = solve((), pol, s0, goals, k_solve)
+    assert X.shape == (2, cfg.planner.horizon + 1, env.state_size)
+    assert np.all(np.asarray(info.cost_final) < np.asarray(info.cost_initial))
+    roll = jax.vmap(lambda x0, u: planner.rollout(env.true_model_step, (), x0, u))(X[:, 0], U)
+    np.testing.assert_allclose(roll, X, atol=1e-4)
+
+
+@pytest.mark.slow
+def test_hvat_on_the_true_simulator_stores_true_transitions():
+    # The whole step with train.hvat_dynamics="true": no model, confidence 1, and every stored
+    # HVAT transition is the simulator's (it would not be if the learned model planned).
+    cfg = tiny(**{"train.hvat_dynamics": "true"})
+    env = AutoReset(dexjax.envs.make(cfg.env.task, cfg=cfg.env))
+    init, train_step = step_lib.make(cfg, env)
+    s = jax.jit(init)(jax.random.PRNGKey(0))
+    assert s.seeds.dynamics is None
+    s, m = _chunk(s, train_step, 8)
+    s, m = _chunk(s, train_step, 8)
+    hv = s.seeds.hvat
+    n = int(hv.size[0])
+    assert n > 0 and float(np.asarray(m["hvat/rounds"]).sum()) > 0
+    d = jax.tree.map(lambda x: x[0, :n], hv.data)
+    np.testing.assert_array_equal(np.asarray(d.conf), 1.0)
+    pred = jax.vmap(lambda a, b: env.true_model_step((), a, b))(d.s, d.action)
+    np.testing.assert_allclose(pred, d.next_s, atol=1e-4)
 
 
 def test_per_seed_squeeze_equals_vmap():

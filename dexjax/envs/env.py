@@ -141,6 +141,18 @@ class HandEnv:
         d = self.hand.from_x(x, self.hand.ctrl_from_action(jnp.clip(u, -1.0, 1.0)))
         return self.hand.s_from_data(d)[1]
 
+    def true_model_step(self, params: Any, s: jax.Array, u: jax.Array) -> jax.Array:
+        """The simulator as a model of ``s``: ``[state_size]`` state after one control step
+        from model state ``s`` under ``u`` (clipped to [-1, 1]).
+
+        Same signature as ``dexjax.dynamics.predict`` (``params`` unused), so the HVAT planner
+        can run on the true dynamics instead of the learned ensemble
+        (``TrainConfig.hvat_dynamics="true"``, a diagnostic). The physics state is rebuilt
+        from ``s`` with ``hand.x_from_s`` (zero solver warm start). Differentiable with
+        ``jax.jacfwd`` for ``impl="jax"``."""
+        x = self.hand.x_from_s(s)
+        return self.physics_to_s(self.physics_dynamics(params, x, u), u)
+
     # ------------------------------------------------------------------ internals
     def _initial_data(self, key: jax.Array) -> mjx.Data:
         k_hand, k_ptr = jax.random.split(key)

@@ -161,6 +161,23 @@ class Hand:
         the next contact forces; carrying it makes ``dynamics(x)`` reproduce ``env.step``."""
         return jnp.concatenate([d.qpos, d.qvel, d.qacc_warmstart])
 
+    def x_from_s(self, s: jax.Array) -> jax.Array:
+        """Flat physics state ``[nx]`` of model state ``s [state_size]``: joint angles and
+        velocities un-scaled (pointer angle from its cos / sin), zero solver warm start.
+
+        The inverse of :meth:`s_from_data` on ``qpos`` / ``qvel`` (the other blocks of ``s``
+        are functions of those and ``ctrl``); the warm start is not in ``s``, so a contact
+        step from ``x_from_s(s)`` can differ from the simulator's own step by the solver's
+        2-iteration residual."""
+        m = self.mj_model
+        qpos = jnp.zeros(m.nq, s.dtype).at[self.hand_qpos].set(s[S_Q])
+        qvel = jnp.zeros(m.nv, s.dtype).at[self.hand_dof].set(s[S_QD] * JOINT_VEL_SCALE)
+        if self.has_pointer:
+            p = s[S_POINTER]
+            qpos = qpos.at[self.pointer_qpos].set(jnp.arctan2(p[1], p[0]))
+            qvel = qvel.at[self.pointer_dof].set(p[2] * POINTER_VEL_SCALE)
+        return jnp.concatenate([qpos, qvel, jnp.zeros(m.nv, s.dtype)])
+
     def from_x(self, x: jax.Array, ctrl: jax.Array) -> mjx.Data:
         nq, nv = self.mj_model.nq, self.mj_model.nv
         return self.d0.replace(qpos=x[:nq], qvel=x[nq:nq + nv], qacc_warmstart=x[nq + nv:],

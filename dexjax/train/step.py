@@ -103,13 +103,15 @@ def _cond_or_zeros(pred: jax.Array, fn: Callable, *args):
     return jax.lax.cond(pred, fn, skip, *args)
 
 
-def make_hvat_solver(cfg: Config, env, agent: Agent) -> Callable:
+def make_hvat_solver(cfg: Config, env, agent: Agent, predict: Callable = dyn.predict) -> Callable:
     """The batched HVAT planning solve of one round (step 4 of the module doc).
 
     Returns ``solve_batch(dyn_params, policy_params, s0, goals, key) -> (X, U, info)``:
     for each of the ``B`` start states ``s0 [B, n]`` and goals ``goals [B, g]``, an initial
     trajectory from the policy rolled out in the ensemble-mean model (``dyn_params``, folded
     or not), then the adaptive iLQR (``cfg.planner``) on the cost ``env.cost(x, u, goal)``;
+    ``predict(params, s, u) -> s'`` is the model planned on (``dyn.predict``, or
+    ``env.true_model_step`` for ``train.hvat_dynamics="true"``);
     ``X [B, H+1, n]``, ``U [B, H, m]`` clipped to [-1, 1], ``info`` an ``ILQRInfo`` of
     ``[B]`` arrays. Batched by ``planner.batch_solver(cfg.planner.batch_mode)``. Pure; also
     what ``bench/profile_plan.py`` times on its own.
@@ -126,10 +128,10 @@ def make_hvat_solver(cfg: Config, env, agent: Agent) -> Callable:
 
     def solve_batch(params, pol_params, s0, goals, key):
         def solve(x0, goal, k):
-            _, U0 = planner.policy_rollout(dyn.predict, params,
+            _, U0 = planner.policy_rollout(predict, params,
                                            lambda pp, x, kk: policy_fn(pp, x, kk, goal),
                                            pol_params, x0, H, k)
-            X, U, info = planner.ilqr(dyn.predict, hvat_cost, x0, U0, pcfg,
+            X, U, info = planner.ilqr(predict, hvat_cost, x0, U0, pcfg,
                                       dyn_params=params, cost_params=goal)
             return X, jnp.clip(U, -1.0, 1.0), info
 
@@ -147,7 +149,10 @@ def make(cfg: Config, env) -> tuple[Callable, Callable]:
     sac_batch = cfg.sac.batch_size
     hvat_frac = cfg.replay.hvat_fraction if t.hvat else 0.0
     H = cfg.planner.horizon
-    use_model = t.hvat
+    # train.hvat_dynamics="true": plan on the simulator (diagnostic), no learned model at all.
+    true_dyn = t.hvat and t.hvat_dynamics == "true"
+    use_model = t.hvat and not true_dyn
+    predict = env.true_model_step if true_dyn else dyn.predict
 
     # ------------------------------------------------------------------ init
     def init_seed(key: jax.Array) -> SeedState:
@@ -225,7 +230,7 @@ def make(cfg: Config, env) -> tuple[Callable, Callable]:
         return ss.replace(dynamics=d, key=key), metrics
 
     # ------------------------------------------------------------------ 4. HVAT planning
-    solve_batch = make_hvat_solver(cfg, env, agent)
+    solve_batch = make_hvat_solver(cfg, env, agent, predict)
 
     def plan_seed(ss: SeedState):
         key, k_start, k_goal, k_pol = jax.random.split(ss.key, 4)
@@ -234,15 +239,17 @@ def make(cfg: Config, env) -> tuple[Callable, Callable]:
         goals = jax.vmap(env.sample_goal)(jax.random.split(k_goal, B))
         # On a device mesh the planning batch is split along the data axis (identity else).
         start, goals = sharding.constrain_batch((start, goals))
-        params = dyn.fold(ss.dynamics.params)  # polar layers pre-folded: C x fewer FLOPs
+        # Polar layers pre-folded: C x fewer FLOPs. The simulator has no parameters.
+        params = () if true_dyn else dyn.fold(ss.dynamics.params)
         X, U, info = solve_batch(params, agent.policy_params(ss.agent), start.s, goals, k_pol)
         # Re-roll the clipped plan in the model, so stored (s, a, s') are consistent.
-        X = jax.vmap(lambda x0, u: planner.rollout(dyn.predict, params, x0, u))(X[:, 0], U)
+        X = jax.vmap(lambda x0, u: planner.rollout(predict, params, x0, u))(X[:, 0], U)
         s, s_next = X[:, :-1], X[:, 1:]
         g = jnp.broadcast_to(goals[:, None], (B, H, goals.shape[-1]))
         flat = lambda x: x.reshape((B * H,) + x.shape[2:])
         s, s_next, a, g = flat(s), flat(s_next), flat(U), flat(g)
-        conf = jax.vmap(lambda x, u: dyn.confidence(params, x, u))(s, a)
+        conf = (jnp.ones((B * H,), jnp.float32) if true_dyn else
+                jax.vmap(lambda x, u: dyn.confidence(params, x, u))(s, a))
         reward = -jax.vmap(env.cost)(s_next, a, g)
         finite = (jnp.isfinite(s_next).all(-1) & jnp.isfinite(reward) & jnp.isfinite(conf))
         zeros = jnp.zeros((B * H,), jnp.float32)
@@ -274,13 +281,15 @@ def make(cfg: Config, env) -> tuple[Callable, Callable]:
         filled = (step + 1) * N >= min_fill
         learning = jnp.logical_and(~warm, filled)
         metrics = dict(m_act)
+        if t.hvat:
+            do_plan = jnp.logical_and(learning, step % t.plan_every == 0)
         if use_model:
             do_model = jnp.logical_and(learning, step % t.model_update_every == 0)
             seeds, m_dyn = _cond_or_zeros(do_model, _per_seed(model_seed, S), seeds)
             metrics.update({f"dynamics/{k}": v for k, v in m_dyn.items()})
             # Plan only once the model has had at least one round.
-            do_plan = jnp.logical_and(learning, step % t.plan_every == 0)
             do_plan = jnp.logical_and(do_plan, seeds.dynamics.step.max() > 0)
+        if t.hvat:
             seeds, m_plan = _cond_or_zeros(do_plan, _per_seed(plan_seed, S), seeds)
             metrics.update(m_plan)
             metrics["hvat/rounds"] = do_plan.astype(jnp.float32) * jnp.ones((S,))
