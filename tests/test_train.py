@@ -152,6 +152,13 @@ def test_per_seed_squeeze_equals_vmap():
     for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
         assert a.shape == b.shape
         np.testing.assert_allclose(a, b, rtol=1e-6)
+    # Seeds in turn (lax.map, used for planning on the simulator) equal the vmap too.
+    tree3 = jax.tree.map(lambda x: jnp.concatenate([x, 2 * x, -x]), tree)
+    got = step_lib._per_seed(lambda t: fn(t, 2.0), 3, sequential=True)(tree3)
+    want = jax.vmap(lambda t: fn(t, 2.0))(tree3)
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
+        assert a.shape == b.shape
+        np.testing.assert_allclose(a, b, rtol=1e-6)
 
 
 def test_bad_config_raises_before_compiling(monkeypatch):

@@ -75,11 +75,15 @@ def make_agent(cfg: Config, obs_size: int, action_size: int) -> Agent:
                      "on-policy agents run through dexjax.train.onpolicy")
 
 
-def _per_seed(fn: Callable, num_seeds: int, in_axes: Any = 0) -> Callable:
+def _per_seed(fn: Callable, num_seeds: int, in_axes: Any = 0, sequential: bool = False
+              ) -> Callable:
     """``jax.vmap(fn, in_axes)`` over the seed axis; for one seed, ``fn`` on the squeezed
     arguments with the outputs given their seed axis back. Same result, but no size-1 batch
     dimension on every matmul and ``while_loop`` of the step: on CPU, batched ``dot_general``s
-    and loops turned into ``select``s cost ~1.3x on the HVAT planning solve (measured)."""
+    and loops turned into ``select``s cost ~1.3x on the HVAT planning solve (measured).
+    ``sequential``: ``lax.map`` over the seeds instead of ``vmap`` (all ``in_axes`` 0)."""
+    if num_seeds > 1 and sequential:
+        return lambda *args: jax.lax.map(lambda a: fn(*a), args)
     if num_seeds > 1:
         return jax.vmap(fn, in_axes=in_axes)
 
@@ -153,6 +157,9 @@ def make(cfg: Config, env) -> tuple[Callable, Callable]:
     true_dyn = t.hvat and t.hvat_dynamics == "true"
     use_model = t.hvat and not true_dyn
     predict = env.true_model_step if true_dyn else dyn.predict
+    # iLQR through MJX vmapped over seeds measured pathological on the CPU (16 problems a seed,
+    # map mode: 2 seeds 3.4 s, 5 seeds > 300 s; lax.map over 5 seeds 10.5 s): seeds in turn.
+    map_seeds = true_dyn and planner.resolve_batch_mode(cfg.planner.batch_mode) == "map"
 
     # ------------------------------------------------------------------ init
     def init_seed(key: jax.Array) -> SeedState:
@@ -290,7 +297,8 @@ def make(cfg: Config, env) -> tuple[Callable, Callable]:
             # Plan only once the model has had at least one round.
             do_plan = jnp.logical_and(do_plan, seeds.dynamics.step.max() > 0)
         if t.hvat:
-            seeds, m_plan = _cond_or_zeros(do_plan, _per_seed(plan_seed, S), seeds)
+            seeds, m_plan = _cond_or_zeros(do_plan, _per_seed(plan_seed, S, sequential=map_seeds),
+                                           seeds)
             metrics.update(m_plan)
             metrics["hvat/rounds"] = do_plan.astype(jnp.float32) * jnp.ones((S,))
         seeds, m_agent = _cond_or_zeros(learning, _per_seed(agent_seed, S), seeds)
