@@ -142,6 +142,8 @@ VARIANTS = {
     # the paper's sequential search with its whole step-size grid in one rollout (the same
     # accepted step as the chunk loop of 8; no chunk loop to run to the slowest problem)
     "seq256c0": _v("sequential", 256, line_search_chunk=0),
+    # session 9: fp32 Jacobians on the default (sequential) search
+    "seq256hi": _v("sequential", 256, jacobian_precision="highest"),
     "seq256i5": _v("sequential", 256, max_iterations=5),
     # session 7: the session-6 defaults (chunk loop of 8, Riccati pass at the backend's
     # default precision, TF32 on a GPU) against the new ones (auto chunk, fp32 Riccati)
