@@ -265,7 +265,9 @@ def test_physics_dynamics_matches_step_and_jacobian_is_finite():
     assert np.all(np.isfinite(jx)) and np.all(np.isfinite(ju)) and np.abs(ju).max() > 0
 
 
-@pytest.mark.parametrize("task", E.TASKS)
+# reach is slow-marked (~30 s of compile): pointer exercises the hand and the pointer blocks
+# of hand.x_from_s; the train tests plan on reach with it.
+@pytest.mark.parametrize("task", [pytest.param("reach", marks=pytest.mark.slow), "pointer"])
 def test_true_model_step_reproduces_env_step(task):
     # The simulator as a model of s (train.hvat_dynamics="true"): from s_t alone (the physics
     # state rebuilt by hand.x_from_s), one step under a_t must give env.step's s_{t+1}.
