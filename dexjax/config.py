@@ -283,6 +283,13 @@ class TrainConfig:
     method) or ``"true"`` (the MJX simulator itself, ``HandEnv.true_model_step``, confidence
     1 and no model rounds): a diagnostic upper bound on what planned data can give when the
     model is perfect. Needs ``env.impl="jax"`` (differentiated with ``jax.jacfwd``)."""
+    hvat_diagnostics: bool = False
+    """Measure each HVAT round against the simulator (metrics ``hvat_diag/*``): the learned
+    model's one-step error on the planned transitions, the reward error it causes, how well
+    confidence tracks that error, the open-loop drift of the plan, and the same one-step
+    error on real transitions for reference. Costs ``plan_batch * (horizon + 1)`` simulator
+    steps a round; changes no training state or random stream. Needs ``env.impl="jax"``;
+    no-op with ``hvat_dynamics="true"``."""
     seed: int = 0
     """Root PRNG seed."""
     num_seeds: int = 1
@@ -463,6 +470,9 @@ class Config:
         if t.hvat and t.hvat_dynamics == "true" and e.impl != "jax":
             raise ValueError("train.hvat_dynamics='true' differentiates the simulator and needs "
                              f"env.impl='jax', got env.impl={e.impl!r}")
+        if t.hvat_diagnostics and e.impl != "jax":
+            raise ValueError("train.hvat_diagnostics=True steps the MJX simulator inside the "
+                             f"train step and needs env.impl='jax', got env.impl={e.impl!r}")
         if t.hvat and t.agent != "sac":
             raise ValueError(f"train.hvat=True needs train.agent='sac', got agent={t.agent!r}")
         if t.seed < 0:

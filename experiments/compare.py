@@ -110,6 +110,50 @@ LABELS = {"hvat_sac": "HVAT-SAC (ours)", "sac": "SAC", "ppo": "PPO", "ddpg": "DD
           "hvat_sac_paper_planner": "HVAT-SAC, paper-sized model and planner",
           "hvat_sac_true_dynamics": "HVAT-SAC, planning on the true simulator"}
 ABLATION_LABELS = {**LABELS, "sac": "HVAT off (plain SAC)"}
+# Methods defined on the command line (``--variant NAME=BASE:KEY=VALUE,...``): their base
+# method and the config overrides applied after the budget's.
+VARIANTS: dict[str, tuple[str, dict]] = {}
+
+
+def parse_variant(spec: str) -> tuple[str, str, dict]:
+    """``"NAME=BASE:KEY=VALUE,KEY=VALUE"`` -> ``(NAME, BASE, {KEY: value})``; each value is
+    read as JSON (``5``, ``true``, ``[64, 64]`` -> a tuple), else kept as a string. Raises
+    ``ValueError`` naming what is wrong (unknown base, missing parts, a name already taken)."""
+    import re
+
+    name, sep, rest = spec.partition("=")
+    base, sep2, body = rest.partition(":")
+    if not (sep and sep2 and name and base and body):
+        raise ValueError(f"--variant {spec!r}: expected NAME=BASE:KEY=VALUE[,KEY=VALUE...]")
+    if not re.fullmatch(r"[A-Za-z0-9_]+", name):
+        raise ValueError(f"--variant {spec!r}: the name must be letters, digits and _")
+    if name in METHODS and name not in VARIANTS:
+        raise ValueError(f"--variant {spec!r}: {name!r} is already a method")
+    if base not in METHODS:
+        raise ValueError(f"--variant {spec!r}: unknown base method {base!r}; "
+                         f"choose from {list(METHODS)}")
+    over = {}
+    for item in re.split(r",(?=\s*[A-Za-z_][\w.]*=)", body):
+        key, eq, val = item.strip().partition("=")
+        if not eq or "." not in key:
+            raise ValueError(f"--variant {spec!r}: {item!r} is not SECTION.FIELD=VALUE")
+        try:
+            v = json.loads(val)
+        except json.JSONDecodeError:
+            v = val
+        over[key] = tuple(v) if isinstance(v, list) else v
+    return name, base, over
+
+
+def register_variant(spec: str) -> str:
+    """Adds a ``--variant`` method to ``METHODS`` / ``LABELS`` (a variant of the same name
+    is replaced); returns its name."""
+    name, base, over = parse_variant(spec)
+    VARIANTS[name] = (base, over)
+    METHODS[name] = dict(METHODS[base])
+    desc = ", ".join(f"{k}={v}" for k, v in over.items())
+    LABELS[name] = ABLATION_LABELS[name] = f"{LABELS[base]}; {desc}"
+    return name
 
 
 @dataclasses.dataclass(frozen=True)
@@ -175,6 +219,7 @@ def method_config(method: str, task: str, budget: Budget, seeds: int, env_steps:
     from dexjax.config import Config
 
     over = dict(METHODS[method])
+    base, extra = VARIANTS.get(method, (method, {}))
     on = over["train.agent"] == "ppo"
     envs = budget.onpolicy_envs if on else budget.offpolicy_envs
     if budget.eval_interval % envs:
@@ -182,15 +227,16 @@ def method_config(method: str, task: str, budget: Budget, seeds: int, env_steps:
     chunk = budget.eval_interval // envs
     over.update(budget.common)
     over.update(budget.onpolicy if on else budget.offpolicy)
-    if method == DENSE:
+    if base == DENSE:
         base = Config()
         pe = over.get("train.plan_every", base.train.plan_every)
         pb = over.get("train.plan_batch", base.train.plan_batch)
         over.update({"train.plan_every": max(1, pe // 4), "train.plan_batch": 2 * pb,
                      "replay.hvat_fraction": 0.5})
-    if method == PAPER_PLANNER:
+    if base == PAPER_PLANNER:
         for field in PAPER_PLANNER_FIELDS:
             over.pop(field, None)
+    over.update(extra)
     if on and chunk % over.get("ppo.rollout_length", 64):
         raise ValueError(f"chunk {chunk} is not a multiple of ppo.rollout_length")
     over.update({"env.task": task, "train.num_envs": envs, "train.chunk_length": chunk,
@@ -421,6 +467,11 @@ def main(argv=None) -> dict:
                    help=f"comma list from {list(METHODS)}")
     p.add_argument("--ablations", default="on", choices=("on", "off"),
                    help="also run the pointer ablations when pointer is among --tasks")
+    p.add_argument("--variant", action="append", default=[],
+                   metavar="NAME=BASE:KEY=VALUE,...",
+                   help="define a method NAME as BASE with config overrides applied after the "
+                        "budget's (values read as JSON), then name it in --methods; e.g. "
+                        "hvat_sac_h3=hvat_sac:planner.horizon=3 (repeatable)")
     p.add_argument("--seeds", type=int, default=5)
     p.add_argument("--seed", type=int, default=0, help="root seed (also fixes the eval goals)")
     p.add_argument("--env-steps", type=int, default=None)
@@ -459,6 +510,11 @@ def main(argv=None) -> dict:
         args.seeds = 2
     if args.tiny and "--tasks" not in argv:
         args.tasks = "pointer"
+    for spec in args.variant:
+        try:
+            register_variant(spec)
+        except ValueError as e:
+            p.error(str(e))
     tasks = [t for t in args.tasks.split(",") if t]
     methods = [m for m in args.methods.split(",") if m]
     unknown = [m for m in methods if m not in METHODS]

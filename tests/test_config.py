@@ -53,6 +53,7 @@ def test_frozen():
     ({"dynamics.ensemble_size": 1}, "dynamics.ensemble_size"),
     ({"train.hvat_dynamics": "oracle"}, "train.hvat_dynamics"),
     ({"train.hvat_dynamics": "true", "env.impl": "warp"}, "train.hvat_dynamics"),
+    ({"train.hvat_diagnostics": True, "env.impl": "warp"}, "train.hvat_diagnostics"),
 ])
 def test_bad_values_name_the_field(override, field):
     with pytest.raises(ValueError, match=field.replace(".", r"\.")):

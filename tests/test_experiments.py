@@ -209,3 +209,39 @@ def test_compare_train_only_skips_the_oracle_and_tables(tmp_path, monkeypatch):
     assert not (out / "compare.md").exists()
     with pytest.raises(SystemExit):
         compare.main(["--tiny", "--train-only", "--aggregate-only", "--out", str(out)])
+
+
+def test_compare_variant_overrides_after_the_budget(tmp_path, monkeypatch):
+    """``--variant NAME=BASE:KEY=VALUE,...`` defines a method: BASE's config with the overrides
+    applied after the budget's (the cpu-small planner.horizon 10 becomes 3), JSON values
+    (lists -> tuples), and clear errors for a malformed spec or an unknown base."""
+    from experiments import compare as C
+
+    name = C.register_variant("hvat_sac_h3=hvat_sac:planner.horizon=3,"
+                              "train.hvat_diagnostics=true,sac.hidden_sizes=[32, 32]")
+    try:
+        v = C.method_config(name, "reach", C.DEFAULT, 2, 3200, 0, tmp_path)
+        base = C.method_config("hvat_sac", "reach", C.DEFAULT, 2, 3200, 0, tmp_path)
+        assert (v.planner.horizon, base.planner.horizon) == (3, 10)
+        assert v.train.hvat_diagnostics and not base.train.hvat_diagnostics
+        assert v.sac.hidden_sizes == (32, 32)
+        assert v.dynamics == base.dynamics and v.replay == base.replay
+        assert "planner.horizon=3" in C.LABELS[name]
+        for bad, match in [("x=nosuch:planner.horizon=3", "unknown base"),
+                           ("x=hvat_sac", "expected NAME=BASE"),
+                           ("sac=hvat_sac:planner.horizon=3", "already a method"),
+                           ("x=hvat_sac:horizon=3", "SECTION.FIELD")]:
+            with pytest.raises(ValueError, match=match):
+                C.parse_variant(bad)
+        trained = []
+        monkeypatch.setattr(C, "run_piece", lambda t, m, *a: trained.append((t, m)))
+        C.main(["--tiny", "--tasks", "reach", "--methods", "sac,hvat_sac_h5", "--train-only",
+                "--variant", "hvat_sac_h5=hvat_sac:planner.horizon=5", "--out",
+                str(tmp_path / "c")])
+        assert trained == [("reach", "sac"), ("reach", "hvat_sac_h5")]
+        with pytest.raises(SystemExit):
+            C.main(["--tiny", "--variant", "bad", "--out", str(tmp_path / "c")])
+    finally:
+        for n in ("hvat_sac_h3", "hvat_sac_h5"):
+            C.METHODS.pop(n, None), C.LABELS.pop(n, None), C.VARIANTS.pop(n, None)
+            C.ABLATION_LABELS.pop(n, None)

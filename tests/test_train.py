@@ -15,7 +15,9 @@ import dexjax
 from dexjax import planner
 from dexjax.config import Config
 from dexjax.envs.wrappers import AutoReset
+from dexjax.train import loop as train_loop
 from dexjax.train import step as step_lib
+from dexjax.types import Transition
 
 
 def tiny(**over) -> Config:
@@ -137,6 +139,68 @@ def test_hvat_on_the_true_simulator_stores_true_transitions():
     np.testing.assert_array_equal(np.asarray(d.conf), 1.0)
     pred = jax.vmap(lambda a, b: env.true_model_step((), a, b))(d.s, d.action)
     np.testing.assert_allclose(pred, d.next_s, atol=1e-4)
+
+
+def test_hvat_diagnostics_oracle():
+    # An exact plan (the simulator's own rollout) has zero error everywhere; moving only its
+    # last state by d gives one-step error d / H (one transition of H wrong by d), drift d at
+    # H and 0 at H // 2, a reward error equal to the cost change, and a confidence that is
+    # lower exactly on the wrong transition correlates -1 with the error.
+    cfg = tiny(**{"planner.horizon": 4})
+    env = dexjax.envs.make(cfg.env.task, cfg=cfg.env)
+    B, H, d = 2, cfg.planner.horizon, 0.01
+    k_reset, k_goal, k_u, k_dyn = jax.random.split(jax.random.key(0), 4)
+    s0 = jax.vmap(env.reset)(jax.random.split(k_reset, B)).s
+    goals = jax.vmap(env.sample_goal)(jax.random.split(k_goal, B))
+    U = jax.random.uniform(k_u, (B, H, env.action_size), minval=-0.5, maxval=0.5)
+    X = jax.vmap(lambda x0, u: planner.rollout(env.true_model_step, (), x0, u))(s0, U)
+    dstate = dexjax.dynamics.init(k_dyn, cfg.dynamics, env.state_size, env.action_size)
+    real_s = X[:, :-1].reshape(B * H, -1)
+    real_a = U.reshape(B * H, -1)
+    pred = jax.vmap(lambda x, u: dexjax.dynamics.predict(dstate.params, x, u))(real_s, real_a)
+    real = Transition(obs=None, action=real_a, reward=None, next_obs=None, terminated=None,
+                      truncated=None, s=real_s, next_s=pred + 0.02, goal=None, conf=None)
+    conf = jnp.ones((B * H,))
+    diag = jax.jit(lambda X, c: step_lib.hvat_diagnostics(env, dstate.params, X, U, goals,
+                                                          c, real))
+    m = {k: float(v) for k, v in diag(X, conf).items()}
+    for k in ("one_step_error", "relative_error", "reward_error", "reward_bias", "drift_mid",
+              "drift_final", "conf_error_corr"):
+        assert abs(m[f"hvat_diag/{k}"]) < 2e-5, (k, m)
+    np.testing.assert_allclose(m["hvat_diag/one_step_error_real"], 0.02, rtol=1e-3)
+    X_bad = X.at[:, H].add(d)
+    last = (jnp.arange(B * H) % H) == H - 1
+    m = {k: float(v) for k, v in diag(X_bad, jnp.where(last, 0.5, 1.0)).items()}
+    np.testing.assert_allclose(m["hvat_diag/one_step_error"], d / H, rtol=1e-3)
+    np.testing.assert_allclose(m["hvat_diag/drift_final"], d, rtol=1e-3)
+    assert abs(m["hvat_diag/drift_mid"]) < 2e-5
+    dr = -(jax.vmap(env.cost)(X_bad[:, H], U[:, -1], goals)
+           - jax.vmap(env.cost)(X[:, H], U[:, -1], goals))
+    np.testing.assert_allclose(m["hvat_diag/reward_bias"], float(dr.sum()) / (B * H),
+                               rtol=1e-3, atol=1e-7)
+    np.testing.assert_allclose(m["hvat_diag/reward_error"], float(jnp.abs(dr).sum()) / (B * H),
+                               rtol=1e-3, atol=1e-7)
+    np.testing.assert_allclose(m["hvat_diag/conf_error_corr"], -1.0, atol=1e-4)
+
+
+def test_hvat_diagnostics_leave_training_unchanged(built):
+    # train.hvat_diagnostics only measures: the state after two chunks is bit-identical to
+    # the plain step's, and the diagnostics are finite and averaged over planning steps only.
+    cfg, env, init, train_step = built
+    cfg_d = cfg.replace(**{"train.hvat_diagnostics": True}).validate()
+    init_d, step_d = step_lib.make(cfg_d, env)
+    s, s_d = init(jax.random.PRNGKey(0)), jax.jit(init_d)(jax.random.PRNGKey(0))
+    for _ in range(2):
+        s, m = _chunk(s, train_step, 8)
+        s_d, m_d = _chunk(s_d, step_d, 8)
+    for a, b in zip(jax.tree.leaves(s), jax.tree.leaves(s_d)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    diag = {k: v for k, v in m_d.items() if k.startswith("hvat_diag/")}
+    assert len(diag) == 8 and not any(k.startswith("hvat_diag/") for k in m)
+    red = train_loop.reduce_chunk(m_d)
+    assert float(np.asarray(m_d["hvat/rounds"]).sum()) > 0
+    assert all(np.isfinite(red[k]) for k in diag)
+    assert red["hvat_diag/one_step_error"] > 0 and red["hvat_diag/one_step_error_real"] > 0
 
 
 def test_per_seed_squeeze_equals_vmap():

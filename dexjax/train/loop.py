@@ -82,10 +82,11 @@ def reduce_chunk(metrics: dict[str, jax.Array]) -> dict[str, float]:
         if k in ("env/nonfinite_resets", "env/sanitized_actions", "hvat/nonfinite",
                  "hvat/rounds"):
             out[k] = float(v.sum())
-        elif k.startswith("hvat/") and rounds is not None and k != "hvat/rounds":
-            # Average only over the steps where planning ran.
+        elif k.startswith(("hvat/", "hvat_diag/")) and rounds is not None:
+            # Average only over the steps where planning ran (diagnostics absent without one).
             w = rounds.reshape(rounds.shape + (1,) * (v.ndim - rounds.ndim))
-            out[k] = float((v * w).sum() / max(w.sum(), 1.0))
+            if w.sum() > 0 or k.startswith("hvat/"):
+                out[k] = float((v * w).sum() / max(w.sum(), 1.0))
         else:
             out[k] = float(v.mean())
     return out

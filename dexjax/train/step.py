@@ -145,6 +145,78 @@ def make_hvat_solver(cfg: Config, env, agent: Agent, predict: Callable = dyn.pre
     return solve_batch
 
 
+def _corr(x: jax.Array, y: jax.Array, w: jax.Array) -> jax.Array:
+    """Weighted Pearson correlation of ``x [K]`` and ``y [K]`` with weights ``w [K]`` (0 where
+    either is constant)."""
+    w = w / jnp.maximum(w.sum(), 1e-12)
+    xc, yc = x - (w * x).sum(), y - (w * y).sum()
+    cov = (w * xc * yc).sum()
+    den = jnp.sqrt((w * xc**2).sum() * (w * yc**2).sum())
+    return jnp.where(den > 1e-12, cov / jnp.maximum(den, 1e-12), 0.0)
+
+
+def hvat_diagnostics(env, params: Any, X: jax.Array, U: jax.Array, goals: jax.Array,
+                     conf: jax.Array, real: Transition) -> dict:
+    """One HVAT round measured against the simulator (``TrainConfig.hvat_diagnostics``).
+
+    Args:
+      env: the ``HandEnv`` (its ``true_model_step`` is the reference dynamics).
+      params: the ensemble parameters the round planned with (folded or not).
+      X: ``[B, H+1, n]`` the plan rolled out in the model; U: ``[B, H, m]`` its actions.
+      goals: ``[B, g]``. conf: ``[B*H]`` the confidence stored with each planned transition.
+      real: real transitions ``[R, ...]`` from the replay buffer (reference error).
+
+    Returns scalars (state errors are mean |.| over the ``n`` state dimensions):
+      ``one_step_error``: model ``s'`` against the simulator's ``s'`` from the same planned
+      ``(s, a)``, the error each stored HVAT transition carries into the TD target;
+      ``one_step_error_real``: the same on real transitions (a planned-state error well above
+      it means the plans leave the data); ``relative_error``: summed error / summed true
+      ``|s' - s|``; ``reward_error``: mean ``|r_model - r_true|`` of the stored rewards;
+      ``reward_bias``: mean ``r_model - r_true`` (> 0: the planner exploits model optimism);
+      ``conf_error_corr``: correlation of confidence with the one-step error (confidence
+      weighting helps only where it is clearly negative); ``drift_mid`` / ``drift_final``: the
+      plan's open-loop state gap to the simulator replaying ``U`` from ``X[:, 0]`` at step
+      ``H // 2`` and ``H``. Non-finite planned transitions are left out.
+    """
+    B, H = U.shape[:2]
+    true_step = lambda x, u: env.true_model_step((), x, u)  # noqa: E731
+    flat = lambda x: x.reshape((B * H,) + x.shape[2:])  # noqa: E731
+    s, s_model, a = flat(X[:, :-1]), flat(X[:, 1:]), flat(U)
+    g = jnp.repeat(goals, H, axis=0)
+    s_true = jax.vmap(true_step)(s, a)
+    r_model = -jax.vmap(env.cost)(s_model, a, g)
+    r_true = -jax.vmap(env.cost)(s_true, a, g)
+    err = jnp.mean(jnp.abs(s_model - s_true), -1)
+    ok = (jnp.isfinite(err) & jnp.isfinite(r_model) & jnp.isfinite(r_true)).astype(jnp.float32)
+    n_ok = jnp.maximum(ok.sum(), 1.0)
+    clean = lambda x: jnp.where(ok > 0, x, 0.0)  # noqa: E731
+    err, dr = clean(err), clean(r_model - r_true)
+    step_size = clean(jnp.mean(jnp.abs(s_true - s), -1))
+
+    def replay_plan(x0, u):
+        def body(x, uk):
+            x1 = true_step(x, uk)
+            return x1, x1
+        return jnp.concatenate([x0[None], jax.lax.scan(body, x0, u)[1]], 0)
+
+    X_true = jax.vmap(replay_plan)(X[:, 0], U)
+    drift = jnp.mean(jnp.abs(X_true - X), -1)  # [B, H+1]
+    drift_ok = jnp.isfinite(drift).all(-1)
+    drift = jnp.where(drift_ok[:, None], drift, 0.0)
+    n_drift = jnp.maximum(drift_ok.sum(), 1)
+    real_pred = jax.vmap(lambda x, u: dyn.predict(params, x, u))(real.s, real.action)
+    return {
+        "hvat_diag/one_step_error": err.sum() / n_ok,
+        "hvat_diag/one_step_error_real": jnp.mean(jnp.abs(real_pred - real.next_s)),
+        "hvat_diag/relative_error": err.sum() / jnp.maximum(step_size.sum(), 1e-12),
+        "hvat_diag/reward_error": jnp.abs(dr).sum() / n_ok,
+        "hvat_diag/reward_bias": dr.sum() / n_ok,
+        "hvat_diag/conf_error_corr": _corr(clean(conf), err, ok),
+        "hvat_diag/drift_mid": drift[:, H // 2].sum() / n_drift,
+        "hvat_diag/drift_final": drift[:, H].sum() / n_drift,
+    }
+
+
 def make(cfg: Config, env) -> tuple[Callable, Callable]:
     """Returns ``(init, train_step)`` for ``cfg`` on the auto-reset ``env`` (see module doc)."""
     t, S, N = cfg.train, cfg.train.num_seeds, cfg.train.num_envs
@@ -160,6 +232,7 @@ def make(cfg: Config, env) -> tuple[Callable, Callable]:
     # iLQR through MJX vmapped over seeds measured pathological on the CPU (16 problems a seed,
     # map mode: 2 seeds 3.4 s, 5 seeds > 300 s; lax.map over 5 seeds 10.5 s): seeds in turn.
     map_seeds = true_dyn and planner.resolve_batch_mode(cfg.planner.batch_mode) == "map"
+    diagnose = use_model and t.hvat_diagnostics
 
     # ------------------------------------------------------------------ init
     def init_seed(key: jax.Array) -> SeedState:
@@ -275,6 +348,10 @@ def make(cfg: Config, env) -> tuple[Callable, Callable]:
             "hvat/reward_mean": tr.reward.mean(),
             "hvat/nonfinite": (1.0 - finite).sum(),
         }
+        if diagnose:
+            # Its own key stream (folded off the round's), so training is unchanged.
+            ref = replay.sample(ss.real, jax.random.fold_in(k_start, 1), B * H)
+            metrics.update(hvat_diagnostics(env, params, X, U, goals, tr.conf, ref))
         return ss.replace(hvat=replay.add(ss.hvat, tr), key=key), metrics
 
     # ------------------------------------------------------------------ the step
