@@ -277,11 +277,28 @@ def run_piece(task: str, method: str, args, budget: Budget, out: Path) -> Path:
                             else None)
                 if r is not None:
                     w.writerow([row["env_steps"], i, r, res.random_return])
+    write_diagnostics(res.history, csv_path.with_suffix(".diag.csv"))
     meta = {"task": task, "method": method, "seeds": args.seeds, "env_steps": args.env_steps,
             "budget": budget.name, "wall_s": wall, "device": jax.devices()[0].device_kind,
             "run_dir": str(res.run_dir), "config": cfg.to_dict()}
     csv_path.with_suffix(".json").write_text(json.dumps(meta, indent=2, default=str))
     return csv_path
+
+
+def write_diagnostics(history: list[dict], path: Path) -> bool:
+    """Writes the ``hvat_diag/*`` metrics (``train.hvat_diagnostics``; seed means of the
+    planning rounds of each chunk) of a run's ``history`` as ``env_steps, <metric>...`` rows
+    to ``path``; nothing (False) when the run recorded none."""
+    rows = [r for r in history if any(k.startswith("hvat_diag/") for k in r)]
+    if not rows:
+        return False
+    keys = sorted({k for r in rows for k in r if k.startswith("hvat_diag/")})
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["env_steps"] + [k.split("/", 1)[1] for k in keys])
+        for r in rows:
+            w.writerow([int(r["env_steps"])] + [r.get(k, "") for k in keys])
+    return True
 
 
 def load_piece(path: Path) -> tuple[np.ndarray, np.ndarray, float]:

@@ -245,3 +245,17 @@ def test_compare_variant_overrides_after_the_budget(tmp_path, monkeypatch):
         for n in ("hvat_sac_h3", "hvat_sac_h5"):
             C.METHODS.pop(n, None), C.LABELS.pop(n, None), C.VARIANTS.pop(n, None)
             C.ABLATION_LABELS.pop(n, None)
+
+
+def test_write_diagnostics_keeps_only_rows_with_hvat_diag(tmp_path):
+    from experiments import compare as C
+
+    path = tmp_path / "d.csv"
+    assert not C.write_diagnostics([{"env_steps": 10, "eval/return": 1.0}], path)
+    assert not path.exists()
+    hist = [{"env_steps": 10, "hvat_diag/one_step_error": 0.5, "hvat_diag/drift_final": 2.0},
+            {"env_steps": 20, "eval/return": 3.0},
+            {"env_steps": 30, "hvat_diag/one_step_error": 0.25, "hvat_diag/drift_final": 1.0}]
+    assert C.write_diagnostics(hist, path)
+    assert path.read_text().splitlines() == ["env_steps,drift_final,one_step_error",
+                                             "10,2.0,0.5", "30,1.0,0.25"]

@@ -142,16 +142,26 @@ def test_hvat_on_the_true_simulator_stores_true_transitions():
 
 
 def test_hvat_diagnostics_oracle():
-    # An exact plan (the simulator's own rollout) has zero error everywhere; moving only its
-    # last state by d gives one-step error d / H (one transition of H wrong by d), drift d at
-    # H and 0 at H // 2, a reward error equal to the cost change, and a confidence that is
-    # lower exactly on the wrong transition correlates -1 with the error.
+    # An exact plan (the reference dynamics' own rollout) has zero error everywhere; moving
+    # only its last state by d gives one-step error d / H (one transition of H wrong by d),
+    # drift d at H and 0 at H // 2, a reward error equal to the cost change, and a confidence
+    # that is lower exactly on the wrong transition correlates -1 with the error. The
+    # function only needs env.true_model_step and env.cost, so a linear stand-in keeps this
+    # test free of MJX compiles (the whole step with the simulator: the slow test below).
+    import types
+
     cfg = tiny(**{"planner.horizon": 4})
-    env = dexjax.envs.make(cfg.env.task, cfg=cfg.env)
-    B, H, d = 2, cfg.planner.horizon, 0.01
-    k_reset, k_goal, k_u, k_dyn = jax.random.split(jax.random.key(0), 4)
-    s0 = jax.vmap(env.reset)(jax.random.split(k_reset, B)).s
-    goals = jax.vmap(env.sample_goal)(jax.random.split(k_goal, B))
+    A_mat = jnp.array([[0.9, 0.1, 0.0], [0.0, 0.8, 0.2], [0.1, 0.0, 0.95]])
+    B_mat = jnp.array([[0.1, 0.0], [0.0, 0.2], [0.05, 0.05]])
+    env = types.SimpleNamespace(
+        true_model_step=lambda p, x, u: A_mat @ x + B_mat @ jnp.clip(u, -1, 1),
+        cost=lambda x, u, g: jnp.sum((x - g) ** 2) + 0.1 * jnp.sum(u**2),
+        state_size=3, action_size=2)
+    k_s0, k_goal, k_u, k_dyn = jax.random.split(jax.random.key(0), 4)
+    B, H = 2, cfg.planner.horizon
+    s0 = jax.random.normal(k_s0, (B, env.state_size))
+    goals = jax.random.normal(k_goal, (B, env.state_size))
+    d = 0.01
     U = jax.random.uniform(k_u, (B, H, env.action_size), minval=-0.5, maxval=0.5)
     X = jax.vmap(lambda x0, u: planner.rollout(env.true_model_step, (), x0, u))(s0, U)
     dstate = dexjax.dynamics.init(k_dyn, cfg.dynamics, env.state_size, env.action_size)
@@ -183,6 +193,7 @@ def test_hvat_diagnostics_oracle():
     np.testing.assert_allclose(m["hvat_diag/conf_error_corr"], -1.0, atol=1e-4)
 
 
+@pytest.mark.slow  # a second compile of the whole HVAT step with the simulator inside (~200 s)
 def test_hvat_diagnostics_leave_training_unchanged(built):
     # train.hvat_diagnostics only measures: the state after two chunks is bit-identical to
     # the plain step's, and the diagnostics are finite and averaged over planning steps only.
