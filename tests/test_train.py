@@ -178,6 +178,9 @@ def test_hvat_diagnostics_oracle():
               "drift_final", "conf_error_corr"):
         assert abs(m[f"hvat_diag/{k}"]) < 2e-5, (k, m)
     np.testing.assert_allclose(m["hvat_diag/one_step_error_real"], 0.02, rtol=1e-3)
+    np.testing.assert_allclose(m["hvat_diag/relative_error_real"],
+                               0.02 * real_s.size / float(jnp.abs(pred + 0.02 - real_s).sum()),
+                               rtol=1e-3)
     X_bad = X.at[:, H].add(d)
     last = (jnp.arange(B * H) % H) == H - 1
     m = {k: float(v) for k, v in diag(X_bad, jnp.where(last, 0.5, 1.0)).items()}
@@ -207,7 +210,7 @@ def test_hvat_diagnostics_leave_training_unchanged(built):
     for a, b in zip(jax.tree.leaves(s), jax.tree.leaves(s_d)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     diag = {k: v for k, v in m_d.items() if k.startswith("hvat_diag/")}
-    assert len(diag) == 8 and not any(k.startswith("hvat_diag/") for k in m)
+    assert len(diag) == 9 and not any(k.startswith("hvat_diag/") for k in m)
     red = train_loop.reduce_chunk(m_d)
     assert float(np.asarray(m_d["hvat/rounds"]).sum()) > 0
     assert all(np.isfinite(red[k]) for k in diag)

@@ -171,12 +171,16 @@ def hvat_diagnostics(env, params: Any, X: jax.Array, U: jax.Array, goals: jax.Ar
       ``(s, a)``, the error each stored HVAT transition carries into the TD target;
       ``one_step_error_real``: the same on real transitions (a planned-state error well above
       it means the plans leave the data); ``relative_error``: summed error / summed true
-      ``|s' - s|``; ``reward_error``: mean ``|r_model - r_true|`` of the stored rewards;
+      ``|s' - s|`` (1 = no better than predicting no change), ``relative_error_real`` the
+      same on the real transitions; ``reward_error``: mean ``|r_model - r_true|`` of the
+      stored rewards;
       ``reward_bias``: mean ``r_model - r_true`` (> 0: the planner exploits model optimism);
       ``conf_error_corr``: correlation of confidence with the one-step error (confidence
       weighting helps only where it is clearly negative); ``drift_mid`` / ``drift_final``: the
       plan's open-loop state gap to the simulator replaying ``U`` from ``X[:, 0]`` at step
-      ``H // 2`` and ``H``. Non-finite planned transitions are left out.
+      ``H // 2`` and ``H``. Non-finite planned transitions are left out. The simulator's
+      step from a model state starts its contact solver cold (``HandEnv.true_model_step``),
+      so the reference itself can differ from a real step by the solver's residual.
     """
     B, H = U.shape[:2]
     true_step = lambda x, u: env.true_model_step((), x, u)  # noqa: E731
@@ -205,10 +209,13 @@ def hvat_diagnostics(env, params: Any, X: jax.Array, U: jax.Array, goals: jax.Ar
     drift = jnp.where(drift_ok[:, None], drift, 0.0)
     n_drift = jnp.maximum(drift_ok.sum(), 1)
     real_pred = jax.vmap(lambda x, u: dyn.predict(params, x, u))(real.s, real.action)
+    real_err = jnp.abs(real_pred - real.next_s)
     return {
         "hvat_diag/one_step_error": err.sum() / n_ok,
-        "hvat_diag/one_step_error_real": jnp.mean(jnp.abs(real_pred - real.next_s)),
+        "hvat_diag/one_step_error_real": real_err.mean(),
         "hvat_diag/relative_error": err.sum() / jnp.maximum(step_size.sum(), 1e-12),
+        "hvat_diag/relative_error_real": real_err.sum() / jnp.maximum(
+            jnp.abs(real.next_s - real.s).sum(), 1e-12),
         "hvat_diag/reward_error": jnp.abs(dr).sum() / n_ok,
         "hvat_diag/reward_bias": dr.sum() / n_ok,
         "hvat_diag/conf_error_corr": _corr(clean(conf), err, ok),
