@@ -46,6 +46,7 @@ Usage::
 
     python -m experiments compare --tiny --tasks pointer --seeds 2
     python -m experiments compare --gpu-sized --tasks reach --methods hvat_sac --seeds 5
+    python -m experiments compare --gpu-sized --tasks reach,pointer --oracle-only
     python -m experiments compare --gpu-sized --tasks reach,pointer --aggregate-only
 """
 
@@ -506,6 +507,10 @@ def main(argv=None) -> dict:
     p.add_argument("--checkpoint", action="store_true",
                    help="checkpoint the final state of off-policy pieces (for fig14 --run-dir)")
     p.add_argument("--aggregate-only", action="store_true", help="no training; tables + plots")
+    p.add_argument("--oracle-only", action="store_true",
+                   help="compute (and cache under experiments/results/oracle/) the oracle of "
+                        "each task at this budget, then stop: no training, no tables (e.g. a "
+                        "device call for the --gpu-sized oracle)")
     p.add_argument("--train-only", action="store_true",
                    help="train the missing pieces, then stop: no oracle, tables or plots (for "
                         "a device call that must not spend its time on the oracle; aggregate "
@@ -514,8 +519,8 @@ def main(argv=None) -> dict:
     args.argv = argv
     if args.tiny and args.gpu_sized:
         p.error("--tiny and --gpu-sized exclude each other")
-    if args.train_only and args.aggregate_only:
-        p.error("--train-only and --aggregate-only exclude each other")
+    if sum((args.train_only, args.aggregate_only, args.oracle_only)) > 1:
+        p.error("--train-only, --aggregate-only and --oracle-only exclude each other")
     budget = TINY if args.tiny else GPU if args.gpu_sized else DEFAULT
     if args.eval_interval is not None:
         if args.eval_interval <= 0:
@@ -543,6 +548,19 @@ def main(argv=None) -> dict:
     todo = [(t, m) for t in tasks for m in methods]
     if ablations and "pointer" in tasks:
         todo += [("pointer", m) for m in ABLATIONS if ("pointer", m) not in todo]
+    if args.oracle_only:
+        from experiments.oracle import cache_path
+
+        res = {}
+        for t in tasks:
+            cfg0 = method_config("sac", t, budget, args.seeds, args.env_steps, args.seed, out)
+            res[t] = oracle_for(t, budget, args, cfg0)
+            tc = cfg0.train
+            path = cache_path(cfg0.env, tc.seed, tc.eval_episodes, tc.eval_episode_length,
+                              budget.oracle_horizon, budget.oracle_iterations)
+            print(f"[compare] {t}: oracle {res[t]['return']:.2f}, random "
+                  f"{res[t]['random_return']:.2f} -> {path}")
+        return res
     if not args.aggregate_only:
         for t, m in todo:
             run_piece(t, m, args, budget, out)

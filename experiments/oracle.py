@@ -16,7 +16,10 @@ horizon, iterations, env-config hash), because it is expensive (one iLQR through
 control step; ~1 min of compile on CPU).
 
 Usage: ``python experiments/oracle.py --task pointer --episodes 4 --length 100
-[--horizon 10 --iterations 20] [--tiny] [--force]``.
+[--horizon 10 --iterations 20] [--tiny] [--force]``. This CLI uses ``EnvConfig(task=...)``
+with its default fields, so its cache entry is the one a study uses only where the study's env
+config is the default; to fill the cache a ``compare`` budget reads, run
+``python -m experiments compare --gpu-sized --tasks reach --oracle-only`` (any budget flag).
 """
 
 from __future__ import annotations

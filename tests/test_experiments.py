@@ -259,3 +259,28 @@ def test_write_diagnostics_keeps_only_rows_with_hvat_diag(tmp_path):
     assert C.write_diagnostics(hist, path)
     assert path.read_text().splitlines() == ["env_steps,drift_final,one_step_error",
                                              "10,2.0,0.5", "30,1.0,0.25"]
+
+
+def test_compare_oracle_only_computes_the_oracle_and_nothing_else(tmp_path, monkeypatch):
+    """``--oracle-only`` asks for the oracle of each task with the budget's evaluation
+    settings (the config aggregation would use) and trains nothing."""
+    from experiments import compare
+
+    asked = []
+
+    def fake_oracle(task, budget, args, cfg):
+        asked.append((task, budget.name, cfg.train.eval_episodes, cfg.env.episode_length))
+        return {"return": -1.0, "random_return": -2.0}
+
+    def no(*a, **k):
+        raise AssertionError("trained or aggregated under --oracle-only")
+
+    monkeypatch.setattr(compare, "oracle_for", fake_oracle)
+    monkeypatch.setattr(compare, "run_piece", no)
+    monkeypatch.setattr(compare, "aggregate", no)
+    res = compare.main(["--gpu-sized", "--tasks", "reach,pointer", "--oracle-only", "--out",
+                        str(tmp_path / "c")])
+    assert asked == [("reach", "gpu", 16, 500), ("pointer", "gpu", 16, 500)]
+    assert set(res) == {"reach", "pointer"}
+    with pytest.raises(SystemExit):
+        compare.main(["--tiny", "--oracle-only", "--train-only", "--out", str(tmp_path / "c")])
