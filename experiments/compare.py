@@ -229,9 +229,9 @@ def method_config(method: str, task: str, budget: Budget, seeds: int, env_steps:
     over.update(budget.common)
     over.update(budget.onpolicy if on else budget.offpolicy)
     if base == DENSE:
-        base = Config()
-        pe = over.get("train.plan_every", base.train.plan_every)
-        pb = over.get("train.plan_batch", base.train.plan_batch)
+        defaults = Config()
+        pe = over.get("train.plan_every", defaults.train.plan_every)
+        pb = over.get("train.plan_batch", defaults.train.plan_batch)
         over.update({"train.plan_every": max(1, pe // 4), "train.plan_batch": 2 * pb,
                      "replay.hvat_fraction": 0.5})
     if base == PAPER_PLANNER:
