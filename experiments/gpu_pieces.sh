@@ -5,8 +5,13 @@
 # Usage (repo root, device machine; the wheels in .whl carried):
 #   COMPARE_ARGS="--gpu-sized --seeds 5 --env-steps 100000" \
 #     bash experiments/gpu_pieces.sh reach:sac:150 reach:hvat_sac:330
-# COMPARE_ARGS also carries --variant definitions. Back on the CPU machine:
+# A spec is task:method:limit_s; method "oracle" computes that task's oracle for the budget in
+# COMPARE_ARGS (`compare --oracle-only`) and returns its JSON under oracle/ in the tarball.
+# PARALLEL=1 starts every piece at once (the pieces are latency-bound and leave the card and
+# the 16 cores mostly idle, so several share one card; their wall times are then not clean
+# timings: card.txt says so). COMPARE_ARGS also carries --variant definitions. Back on the CPU:
 #   tar xzf <files_at>/pieces.tgz -C experiments/results/<study>
+#   mv experiments/results/<study>/oracle/*.json experiments/results/oracle/  # oracle pieces
 # then aggregate there with `python -m experiments compare ... --aggregate-only`.
 # A piece stopped by its limit leaves its partial train_runs/<task>-<method>/metrics.jsonl.
 # SKIP_INSTALL=1 PY=.venv/bin/python OUT=/tmp/o runs it on this machine (a smoke test).
@@ -17,17 +22,36 @@ PY=${PY:-python3}
 export PYTHONPATH=/tmp/site:$PWD XLA_PYTHON_CLIENT_PREALLOCATE=false
 unset MUJOCO_GL
 W=/tmp/pieces
-mkdir -p "$W"
+mkdir -p "$W/oracle"
 nvidia-smi --query-gpu=name --format=csv,noheader > "$OUT/card.txt" 2>&1 || echo cpu > "$OUT/card.txt"
+[ -z "${PARALLEL:-}" ] || echo "PARALLEL: $# pieces shared the card; walls are not clean timings" >> "$OUT/card.txt"
+ORACLE_DIR=experiments/results/oracle
+
+piece() {  # task method limit
+  local task=$1 method=$2 limit=$3 start rc
+  start=$(date +%s)
+  if [ "$method" = oracle ]; then
+    # shellcheck disable=SC2086
+    timeout "$limit" "$PY" -m experiments compare --tasks "$task" --oracle-only --out "$W" \
+      ${COMPARE_ARGS:-} > "$W/$task-oracle.log" 2>&1
+    rc=$?
+    find "$ORACLE_DIR" -name "${task}_*.json" -newer "$W/.start" -exec cp {} "$W/oracle/" \;
+  else
+    # shellcheck disable=SC2086
+    timeout "$limit" "$PY" -m experiments compare --tasks "$task" --methods "$method" \
+      --ablations off --train-only --out "$W" ${COMPARE_ARGS:-} > "$W/$task-$method.log" 2>&1
+    rc=$?
+  fi
+  echo "$task $method rc=$rc wall=$(( $(date +%s) - start ))s" >> "$OUT/card.txt"
+}
+
+touch "$W/.start"
 for spec in "$@"; do
   IFS=: read -r task method limit <<< "$spec"
-  start=$(date +%s)
-  # shellcheck disable=SC2086
-  timeout "$limit" "$PY" -m experiments compare --tasks "$task" --methods "$method" \
-    --ablations off --train-only --out "$W" ${COMPARE_ARGS:-} > "$W/$task-$method.log" 2>&1
-  echo "$task $method rc=$? wall=$(( $(date +%s) - start ))s" >> "$OUT/card.txt"
+  if [ -n "${PARALLEL:-}" ]; then piece "$task" "$method" "$limit" & else piece "$task" "$method" "$limit"; fi
 done
-find "$W" -name checkpoints -prune -o -name "*.png" -prune -o -type f -print \
+wait
+find "$W" -name checkpoints -prune -o -name "*.png" -prune -o -name .start -o -type f -print \
   | sed "s|^$W/||" > "$W/manifest.txt"
 tar czf "$OUT/pieces.tgz" -C "$W" -T "$W/manifest.txt"
 cat "$OUT/card.txt"
