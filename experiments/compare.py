@@ -252,6 +252,20 @@ def method_config(method: str, task: str, budget: Budget, seeds: int, env_steps:
 
 
 # ---------------------------------------------------------------------- running pieces
+def set_aside(run_dir: Path) -> Path | None:
+    """Renames an existing ``run_dir`` (an earlier, unfinished or superseded training of the
+    same piece) to ``<name>.old-<n>`` so the new training starts a fresh folder and nothing
+    is lost; returns the new name (None when there was nothing to move)."""
+    if not run_dir.exists():
+        return None
+    n = 1
+    while (old := run_dir.with_name(f"{run_dir.name}.old-{n}")).exists():
+        n += 1
+    run_dir.rename(old)
+    print(f"[compare] kept the earlier {run_dir} as {old}")
+    return old
+
+
 def run_piece(task: str, method: str, args, budget: Budget, out: Path) -> Path:
     """Trains one (task, method) over all seeds; writes its long-format CSV and meta JSON."""
     import jax
@@ -264,6 +278,7 @@ def run_piece(task: str, method: str, args, budget: Budget, out: Path) -> Path:
         return csv_path
     cfg = method_config(method, task, budget, args.seeds, args.env_steps, args.seed,
                         out / "train_runs", checkpoint=args.checkpoint)
+    set_aside(Path(cfg.train.run_dir) / cfg.train.run_name)  # a killed or --force'd earlier try
     print(f"[compare] {task}/{method}: training {args.seeds} seeds x {args.env_steps} env steps")
     t0 = time.perf_counter()
     res = dexjax.train(cfg)

@@ -55,7 +55,11 @@ def _train_small(tiny: bool, out: Path) -> Path:
 
         over.update({**DEFAULT.common, **DEFAULT.offpolicy, "train.total_env_steps": 100_000,
                      "train.chunk_length": 100})
-    res = dexjax.train(Config().replace(**over).validate())
+    cfg = Config().replace(**over).validate()
+    from experiments.compare import set_aside
+
+    set_aside(Path(cfg.train.run_dir) / cfg.train.run_name)
+    res = dexjax.train(cfg)
     return res
 
 

@@ -6,12 +6,14 @@
 #   COMPARE_ARGS="--gpu-sized --seeds 5 --env-steps 100000" \
 #     bash experiments/gpu_pieces.sh reach:sac:150 reach:hvat_sac:330
 # A spec is task:method:limit_s; method "oracle" computes that task's oracle for the budget in
-# COMPARE_ARGS (`compare --oracle-only`) and returns its JSON under oracle/ in the tarball.
+# COMPARE_ARGS (`compare --oracle-only`) and returns its JSON under oracle/ in the tarball, or,
+# when the limit stops it first, its .partial.npz (saved after every segment of 50 control
+# steps), which the next call carries back and resumes: commit it under experiments/results/oracle.
 # PARALLEL=1 starts every piece at once (the pieces are latency-bound and leave the card and
 # the 16 cores mostly idle, so several share one card; their wall times are then not clean
 # timings: card.txt says so). COMPARE_ARGS also carries --variant definitions. Back on the CPU:
 #   tar xzf <files_at>/pieces.tgz -C experiments/results/<study>
-#   mv experiments/results/<study>/oracle/*.json experiments/results/oracle/  # oracle pieces
+#   mv experiments/results/<study>/oracle/* experiments/results/oracle/  # oracle pieces
 # then aggregate there with `python -m experiments compare ... --aggregate-only`.
 # A piece stopped by its limit leaves its partial train_runs/<task>-<method>/metrics.jsonl.
 # SKIP_INSTALL=1 PY=.venv/bin/python OUT=/tmp/o runs it on this machine (a smoke test).
@@ -35,7 +37,7 @@ piece() {  # task method limit
     timeout "$limit" "$PY" -m experiments compare --tasks "$task" --oracle-only --out "$W" \
       ${COMPARE_ARGS:-} > "$W/$task-oracle.log" 2>&1
     rc=$?
-    find "$ORACLE_DIR" -name "${task}_*.json" -newer "$W/.start" -exec cp {} "$W/oracle/" \;
+    find "$ORACLE_DIR" -name "${task}_*" -newer "$W/.start" -exec cp {} "$W/oracle/" \;
   else
     # shellcheck disable=SC2086
     timeout "$limit" "$PY" -m experiments compare --tasks "$task" --methods "$method" \

@@ -78,6 +78,40 @@ def test_oracle_tiny_is_cached(oracle_cache):
 
 
 @pytest.mark.slow
+def test_oracle_segments_resume_and_match_one_scan(oracle_cache):
+    """The oracle's resumable segments reproduce the single-scan episode, and a run stopped
+    after one segment (its partial file kept) then resumed gives the uninterrupted result."""
+    import dataclasses
+
+    import jax
+
+    from dexjax import envs
+    from dexjax.config import EnvConfig, PlannerConfig
+    from dexjax.train import evaluate as ev
+    from experiments import oracle
+
+    cfg = dataclasses.replace(EnvConfig(task="reach"), episode_length=6, sim_substeps=2)
+    args = dict(env_cfg=cfg, seed=0, episodes=2, length=6, horizon=2, iterations=1, segment=2)
+    assert oracle.segment_length(6, 4) == 3 and oracle.segment_length(500, 50) == 50
+    assert oracle.oracle(**args, max_segments=1) is None  # stopped after 2 of 6 steps
+    part = list(oracle_cache.glob("*.partial.npz"))
+    assert len(part) == 1
+    resumed = oracle.oracle(**args)
+    assert resumed["calls"] == 2 and not part[0].exists() and resumed["device"] == "cpu"
+    assert resumed["segment"] == 2 and len(resumed["returns"]) == 2
+    env = envs.make("reach", cfg=cfg)
+    one = jax.jit(jax.vmap(oracle.make_episode(env, 6, PlannerConfig(horizon=2,
+                                                                      max_iterations=1))))
+    np.testing.assert_allclose(resumed["returns"], one(ev.eval_keys(0, 2))["return"],
+                               rtol=1e-5)
+    # a partial file from another configuration is refused by name
+    oracle._save_partial(oracle.cache_path(cfg, 0, 2, 6, 2, 1, oracle_cache).with_name(
+        "x.partial.npz"), {"a": np.zeros(3)}, {}, 2, 0.0, 1)
+    with pytest.raises(ValueError, match="does not match"):
+        oracle._load_partial(oracle_cache / "x.partial.npz", {"a": np.zeros(4)})
+
+
+@pytest.mark.slow
 def test_compare_and_report_tiny(tmp_path, oracle_cache):
     from experiments import compare, report
 
@@ -284,3 +318,17 @@ def test_compare_oracle_only_computes_the_oracle_and_nothing_else(tmp_path, monk
     assert set(res) == {"reach", "pointer"}
     with pytest.raises(SystemExit):
         compare.main(["--tiny", "--oracle-only", "--train-only", "--out", str(tmp_path / "c")])
+
+
+def test_set_aside_keeps_an_earlier_piece(tmp_path):
+    """A piece trained again (killed earlier, or ``--force``) moves the old folder to
+    ``<name>.old-<n>`` instead of mixing logs with it or deleting it."""
+    from experiments.compare import set_aside
+
+    run = tmp_path / "reach-sac"
+    assert set_aside(run) is None
+    for n in (1, 2):
+        run.mkdir()
+        (run / "metrics.jsonl").write_text(f"try {n}\n")
+        assert set_aside(run) == tmp_path / f"reach-sac.old-{n}" and not run.exists()
+    assert (tmp_path / "reach-sac.old-2" / "metrics.jsonl").read_text() == "try 2\n"

@@ -250,6 +250,29 @@ def test_bad_config_raises_before_compiling(monkeypatch):
         dexjax.train(Config().replace(**{"replay.hvat_fraction": 2.0}))
 
 
+def test_fresh_run_never_mixes_with_an_old_one(tmp_path, monkeypatch):
+    """A fresh run into a named folder that already holds a run is refused before anything is
+    built (its metrics.jsonl would interleave with the old one's); unnamed runs started in the
+    same second get distinct folders."""
+    def boom(*a, **k):
+        raise AssertionError("built something before checking the run folder")
+
+    monkeypatch.setattr(step_lib, "make", boom)
+    (tmp_path / "taken").mkdir()
+    (tmp_path / "taken" / "metrics.jsonl").write_text('{"step": 1}\n')
+    cfg = Config().replace(**{"train.run_dir": str(tmp_path), "train.run_name": "taken"})
+    with pytest.raises(FileExistsError, match="already holds a run.*resume="):
+        dexjax.train(cfg)
+    assert (tmp_path / "taken" / "metrics.jsonl").read_text() == '{"step": 1}\n'
+    from dexjax.train import loop
+
+    monkeypatch.setattr(loop.time, "strftime", lambda fmt: "20261216-000000")
+    unnamed = Config().replace(**{"train.run_dir": str(tmp_path)})
+    dirs = [loop._make_run_dir(unnamed, None) for _ in range(3)]
+    assert [d.name for d in dirs] == ["20261216-000000", "20261216-000000-2",
+                                      "20261216-000000-3"]
+
+
 # The GAN-off run is slow-marked: it is one more full HVAT compile (~80 s of the CPU suite's
 # 15-minute budget), and chi = 0 itself is covered by test_dynamics (chi 0 == regression).
 @pytest.mark.parametrize("hvat, chi, seeds", [

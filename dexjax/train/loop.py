@@ -54,15 +54,32 @@ class NonFiniteError(RuntimeError):
     """Raised when a chunk produced non-finite losses or parameters (nothing is saved)."""
 
 
-def _make_run_dir(cfg: Config, resume: str | None) -> Path:
+def _make_run_dir(cfg: Config, resume: str | None, main: bool = True) -> Path:
+    """The run folder: ``resume`` itself, else ``train.run_dir / train.run_name`` (a fresh
+    folder that must not already hold a run: its logs would mix with the old ones), else a
+    new time-stamped folder (``-2``, ``-3``... appended when that stamp is taken). ``main``:
+    this process writes the run (in a multi-process run the others only join it)."""
     if resume is not None:
         run_dir = Path(resume)
         if not (run_dir / "config.json").exists():
             raise FileNotFoundError(f"resume={resume!r}: no config.json in that folder; "
                                     "pass the run folder that dexjax.train created")
         return run_dir
-    name = cfg.train.run_name or time.strftime("%Y%m%d-%H%M%S")
-    run_dir = Path(cfg.train.run_dir) / name
+    base = Path(cfg.train.run_dir)
+    if cfg.train.run_name:
+        run_dir = base / cfg.train.run_name
+        held = [f for f in ("config.json", "metrics.jsonl", "checkpoints")
+                if (run_dir / f).exists()]
+        if main and held:
+            raise FileExistsError(
+                f"train.run_dir / train.run_name = {str(run_dir)!r} already holds a run "
+                f"({', '.join(held)}); pass resume={str(run_dir)!r} to continue it, or choose "
+                "another train.run_name (or move that folder away)")
+    else:
+        stamp = time.strftime("%Y%m%d-%H%M%S")
+        run_dir, i = base / stamp, 2
+        while main and run_dir.exists():
+            run_dir, i = base / f"{stamp}-{i}", i + 1
     run_dir.mkdir(parents=True, exist_ok=True)
     return run_dir
 
@@ -182,7 +199,7 @@ def train(cfg: Config, resume: str | None = None) -> TrainResult:
     main = sharding.is_main_process()
     # --- end parallel
 
-    run_dir = _make_run_dir(cfg, resume)
+    run_dir = _make_run_dir(cfg, resume, main)
     if resume is not None:
         stored = Config.from_json((run_dir / "config.json").read_text())
         # Only the budget may change on resume (extending a run); anything else would make
