@@ -459,9 +459,13 @@ def _plot(curves: dict, labels: dict, path: Path, title: str) -> None:
 def write_markdown(results: dict, args, budget: Budget, out: Path) -> None:
     import jax
 
+    trained_on = ", ".join(sorted({json.loads(m.read_text()).get("device", "?")
+                                   for m in out.glob("runs/*/*.json")})) or "?"
+
     md = [f"# Comparison (Fig. 12 / Table 5): budget `{budget.name}`", "",
           f"Command: `python -m experiments compare {shlex.join(args.argv)}`  ",
-          f"Device: {jax.devices()[0].device_kind}; seeds: {args.seeds}; env steps per method "
+          f"Device (training, from the pieces' meta JSON): {trained_on}; tables made on "
+          f"{jax.devices()[0].device_kind}; seeds: {args.seeds}; env steps per method "
           f"and seed: {args.env_steps}; eval every {budget.eval_interval} env steps.", ""]
     if budget.name == "tiny":
         md += ["**Tiny smoke budget: these numbers say nothing about the paper's claim.**", ""]
