@@ -175,8 +175,10 @@ def test_hvat_diagnostics_oracle():
                                                           c, real))
     m = {k: float(v) for k, v in diag(X, conf).items()}
     for k in ("one_step_error", "relative_error", "reward_error", "reward_bias", "drift_mid",
-              "drift_final", "conf_error_corr"):
+              "drift_final", "conf_error_corr", "one_step_error_p95", "one_step_error_max"):
         assert abs(m[f"hvat_diag/{k}"]) < 2e-5, (k, m)
+    # planned next states X[:, 1:H] are real states; only the final ones X[:, H] can be outside
+    assert m["hvat_diag/outside_real_range"] <= 1 / H + 1e-6
     np.testing.assert_allclose(m["hvat_diag/one_step_error_real"], 0.02, rtol=1e-3)
     np.testing.assert_allclose(m["hvat_diag/relative_error_real"],
                                0.02 * real_s.size / float(jnp.abs(pred + 0.02 - real_s).sum()),
@@ -194,6 +196,12 @@ def test_hvat_diagnostics_oracle():
     np.testing.assert_allclose(m["hvat_diag/reward_error"], float(jnp.abs(dr).sum()) / (B * H),
                                rtol=1e-3, atol=1e-7)
     np.testing.assert_allclose(m["hvat_diag/conf_error_corr"], -1.0, atol=1e-4)
+    # the tail: 2 of the 8 transitions are wrong by d in every component
+    np.testing.assert_allclose(m["hvat_diag/one_step_error_max"], d, rtol=1e-3)
+    np.testing.assert_allclose(m["hvat_diag/one_step_error_p95"], d, rtol=1e-3)
+    m = {k: float(v) for k, v in diag(X.at[:, H].add(100.0), conf).items()}
+    np.testing.assert_allclose(m["hvat_diag/outside_real_range"], 1 / H, rtol=1e-6)
+    np.testing.assert_allclose(m["hvat_diag/one_step_error_max"], 100.0, rtol=1e-4)
 
 
 @pytest.mark.slow  # a second compile of the whole HVAT step with the simulator inside (~200 s)
@@ -210,7 +218,7 @@ def test_hvat_diagnostics_leave_training_unchanged(built):
     for a, b in zip(jax.tree.leaves(s), jax.tree.leaves(s_d)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     diag = {k: v for k, v in m_d.items() if k.startswith("hvat_diag/")}
-    assert len(diag) == 9 and not any(k.startswith("hvat_diag/") for k in m)
+    assert len(diag) == 12 and not any(k.startswith("hvat_diag/") for k in m)
     red = train_loop.reduce_chunk(m_d)
     assert float(np.asarray(m_d["hvat/rounds"]).sum()) > 0
     assert all(np.isfinite(red[k]) for k in diag)

@@ -178,7 +178,11 @@ def hvat_diagnostics(env, params: Any, X: jax.Array, U: jax.Array, goals: jax.Ar
       ``conf_error_corr``: correlation of confidence with the one-step error (confidence
       weighting helps only where it is clearly negative); ``drift_mid`` / ``drift_final``: the
       plan's open-loop state gap to the simulator replaying ``U`` from ``X[:, 0]`` at step
-      ``H // 2`` and ``H``. Non-finite planned transitions are left out. The simulator's
+      ``H // 2`` and ``H``; the error's tail, where a mean hides it: ``one_step_error_p95``
+      and ``one_step_error_max`` over the round's transitions; ``outside_real_range``: the
+      fraction of planned next states with a component outside the ``[min, max]`` of the
+      real sample's states (plans that leave the data, where the critic extrapolates).
+      Non-finite planned transitions are left out. The simulator's
       step from a model state starts its contact solver cold (``HandEnv.true_model_step``),
       so the reference itself can differ from a real step by the solver's residual.
     """
@@ -210,8 +214,14 @@ def hvat_diagnostics(env, params: Any, X: jax.Array, U: jax.Array, goals: jax.Ar
     n_drift = jnp.maximum(drift_ok.sum(), 1)
     real_pred = jax.vmap(lambda x, u: dyn.predict(params, x, u))(real.s, real.action)
     real_err = jnp.abs(real_pred - real.next_s)
+    seen = jnp.concatenate([real.s, real.next_s], 0)
+    lo, hi = seen.min(0), seen.max(0)
+    outside = jnp.any((s_model < lo) | (s_model > hi), -1).astype(jnp.float32)
     return {
         "hvat_diag/one_step_error": err.sum() / n_ok,
+        "hvat_diag/one_step_error_p95": jnp.nanquantile(jnp.where(ok > 0, err, jnp.nan), 0.95),
+        "hvat_diag/one_step_error_max": err.max(),
+        "hvat_diag/outside_real_range": (outside * ok).sum() / n_ok,
         "hvat_diag/one_step_error_real": real_err.mean(),
         "hvat_diag/relative_error": err.sum() / jnp.maximum(step_size.sum(), 1e-12),
         "hvat_diag/relative_error_real": real_err.sum() / jnp.maximum(
