@@ -174,6 +174,10 @@ def oracle(env_cfg: EnvConfig, seed: int, episodes: int, length: int, horizon: i
     path.parent.mkdir(parents=True, exist_ok=True)
     if partial.exists() and not force:
         carry, outs, done, wall0, calls, devices = _load_partial(partial, carry)
+        if done % seg or outs["reward"].shape != (episodes, done):
+            raise ValueError(f"partial oracle file {partial} stopped at step {done}, which "
+                             f"segments of {seg} steps do not continue; pass the segment it "
+                             "was made with, or force=True")
         calls += 1
         print(f"[oracle] {path.name}: resuming at step {done}/{length}", flush=True)
     for _ in range(length // seg if max_segments is None else max_segments):
