@@ -24,6 +24,9 @@ from test_train import tiny  # noqa: E402
 import dexjax  # noqa: E402
 
 
+# Slow-marked in session 11 (268 s on the 2-core CPU: the default run had grown to ~28 min;
+# PPO's update and loss are covered by tests/test_ppo.py; this is the dispatch through train).
+@pytest.mark.slow
 def test_train_from_config_ppo_tiny(tmp_path):
     """``dexjax.train`` dispatches PPO configs: seeds vmapped, the off-policy history format,
     the shared random reference, a run folder with config + metrics."""

@@ -37,6 +37,9 @@ def test_config_validation():
     assert Config.from_json(cfg.to_json()) == cfg.validate()
 
 
+# Slow-marked in session 11 (355 s: a second process with 4 host devices compiles the whole
+# train step again; issue 9 is blocked on real multi-device hardware anyway).
+@pytest.mark.slow
 def test_sharded_equals_single_device(tmp_path):
     env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={NDEV}",
                JAX_PLATFORMS="cpu", DEXJAX_TEST_TMP=str(tmp_path))

@@ -102,6 +102,9 @@ def test_hvat_writes_finite_confident_transitions(built):
     assert float(np.asarray(m["hvat/rounds"]).sum()) > 0
 
 
+# Slow-marked in session 11 (335 s: the iLQR through MJX compiles on CPU; a diagnostic mode,
+# train.hvat_dynamics="true"; kept out of the default run for its 15-minute budget).
+@pytest.mark.slow
 def test_hvat_solver_on_the_true_simulator_lowers_cost():
     # train.hvat_dynamics="true": the planning solve the train step calls, run on the
     # simulator itself; its plan must be the simulator's rollout of its controls and must
