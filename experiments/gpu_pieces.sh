@@ -37,7 +37,8 @@ piece() {  # task method limit
     timeout "$limit" "$PY" -m experiments compare --tasks "$task" --oracle-only --out "$W" \
       ${COMPARE_ARGS:-} > "$W/$task-oracle.log" 2>&1
     rc=$?
-    find "$ORACLE_DIR" -name "${task}_*" -newer "$W/.start" -exec cp {} "$W/oracle/" \;
+    find "$ORACLE_DIR" \( -name "${task}_*.json" -o -name "${task}_*.partial.npz" \) \
+      -newer "$W/.start" -exec cp {} "$W/oracle/" \;  # not a half-written .tmp.npz
   else
     # shellcheck disable=SC2086
     timeout "$limit" "$PY" -m experiments compare --tasks "$task" --methods "$method" \
