@@ -4,12 +4,22 @@ Compile time, not run time, dominates this CPU suite (DESIGN.md): identical prog
 from fresh closures (each ``dexjax.train`` call builds its own) hit the on-disk cache instead
 of recompiling. The cache lives in ``.jax_cache`` (git-ignored) unless
 ``JAX_COMPILATION_CACHE_DIR`` says otherwise.
+
+XLA's CPU backend compiles at LLVM optimisation level 0 without its expensive passes: the
+suite's programs run for seconds but compile for minutes, and level 0 cut the compile-bound
+env fixture 90 s -> 62 s (2-core CPU, session 12). Set ``DEXJAX_TEST_XLA_OPT=1`` to test the
+optimised build (what users run) instead; tolerances hold for both.
 """
 
 import os
 from pathlib import Path
 
-import jax
+if not os.environ.get("DEXJAX_TEST_XLA_OPT"):  # before jax starts its backend
+    os.environ["XLA_FLAGS"] = " ".join([os.environ.get("XLA_FLAGS", ""),
+                                        "--xla_backend_optimization_level=0",
+                                        "--xla_llvm_disable_expensive_passes=true"]).strip()
+
+import jax  # noqa: E402
 
 _cache = os.environ.get("JAX_COMPILATION_CACHE_DIR",
                         str(Path(__file__).resolve().parents[1] / ".jax_cache"))

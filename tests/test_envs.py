@@ -323,5 +323,8 @@ def test_render_writes_gif(tmp_path, pointer_bundle):
         pytest.skip(f"no headless GL backend: {e}")
     assert frames.shape == (3, 48, 64, 3) and frames.dtype == np.uint8
     assert frames.mean() > 20                       # lit scene, not black
+    # The trainer's video renders the evaluation's qpos [T, nq] alone: the same frames.
+    np.testing.assert_array_equal(
+        render(pointer_bundle.env, np.asarray(states.data.qpos), height=48, width=64), frames)
     path = write_video(frames, str(tmp_path / "pointer.gif"), fps=10)
     assert (tmp_path / "pointer.gif").stat().st_size > 100 and path.endswith(".gif")

@@ -40,41 +40,45 @@ def tiny(**over) -> Config:
 
 @pytest.fixture(scope="module")
 def built():
+    """The trainer's own build of ``tiny()`` (``loop._build``): the same train step object,
+    placement and chunk length that ``dexjax.train`` uses, so the chunk compiled here is the
+    one the resume test's three ``dexjax.train`` calls reuse (in-process jit cache)."""
     cfg = tiny()
-    env = AutoReset(dexjax.envs.make(cfg.env.task, cfg=cfg.env))
-    init, train_step = step_lib.make(cfg, env)
-    return cfg, env, jax.jit(init), train_step
+    b = train_loop._build(cfg)
+    from dexjax.train import sharding
+
+    init = lambda key: sharding.init_sharded(b.init, key, b.shardings)  # noqa: E731
+    return cfg, b, init, b.train_step
 
 
 def _chunk(state, train_step, n):
-    return step_lib.run_chunk(state, train_step, n)
+    # The trainer's chunk: the state keeps its placement, so no chunk after the first
+    # compiles again (test_no_retrace_and_determinism).
+    placement = jax.tree.map(lambda x: x.sharding, state)
+    return train_loop.run_chunk_placed(state, train_step, n, placement)
 
 
 def test_no_retrace_and_determinism(built):
-    cfg, env, init, train_step = built
-    traces = []
-
-    def counted(ts):
-        traces.append(1)
-        return train_step(ts)
-
+    cfg, _, init, train_step = built
+    n = cfg.train.chunk_length
     s = init(jax.random.PRNGKey(0))
-    s, m1 = _chunk(s, counted, 8)
-    n = len(traces)
-    s, m2 = _chunk(s, counted, 8)
-    assert len(traces) == n, "second chunk retraced the train step"
+    s, m1 = _chunk(s, train_step, n)
+    compiled = step_lib.run_chunk._cache_size()
+    s, m2 = _chunk(s, train_step, n)
+    assert step_lib.run_chunk._cache_size() == compiled, "second chunk retraced the train step"
     # Same seed -> bit-identical metrics; different seed -> different.
     s_b = init(jax.random.PRNGKey(0))
-    s_b, m1b = _chunk(s_b, counted, 8)
+    s_b, m1b = _chunk(s_b, train_step, n)
+    assert step_lib.run_chunk._cache_size() == compiled, "a fresh state retraced the step"
     for k in m1:
         np.testing.assert_array_equal(np.asarray(m1[k]), np.asarray(m1b[k]), err_msg=k)
     s_c = init(jax.random.PRNGKey(1))
-    _, m1c = _chunk(s_c, counted, 8)
+    _, m1c = _chunk(s_c, train_step, n)
     assert not np.array_equal(np.asarray(m1["env/reward"]), np.asarray(m1c["env/reward"]))
 
 
 def test_scan_equals_python_loop(built):
-    cfg, env, init, train_step = built
+    cfg, _, init, train_step = built
     s_scan, m_scan = _chunk(init(jax.random.PRNGKey(3)), train_step, 8)
     step = jax.jit(train_step)
     s = init(jax.random.PRNGKey(3))
@@ -89,7 +93,7 @@ def test_scan_equals_python_loop(built):
 
 
 def test_hvat_writes_finite_confident_transitions(built):
-    cfg, env, init, train_step = built
+    cfg, _, init, train_step = built
     s = init(jax.random.PRNGKey(0))
     s, m = _chunk(s, train_step, 8)
     s, m = _chunk(s, train_step, 8)
@@ -211,10 +215,14 @@ def test_hvat_diagnostics_oracle():
 def test_hvat_diagnostics_leave_training_unchanged(built):
     # train.hvat_diagnostics only measures: the state after two chunks is bit-identical to
     # the plain step's, and the diagnostics are finite and averaged over planning steps only.
-    cfg, env, init, train_step = built
+    from dexjax.train import sharding
+
+    cfg, _, init, train_step = built
     cfg_d = cfg.replace(**{"train.hvat_diagnostics": True}).validate()
-    init_d, step_d = step_lib.make(cfg_d, env)
-    s, s_d = init(jax.random.PRNGKey(0)), jax.jit(init_d)(jax.random.PRNGKey(0))
+    b_d = train_loop._build(cfg_d)
+    step_d = b_d.train_step
+    s = init(jax.random.PRNGKey(0))
+    s_d = sharding.init_sharded(b_d.init, jax.random.PRNGKey(0), b_d.shardings)
     for _ in range(2):
         s, m = _chunk(s, train_step, 8)
         s_d, m_d = _chunk(s_d, step_d, 8)
@@ -301,6 +309,13 @@ def test_switch_smoke(tmp_path, hvat, chi, seeds):
     assert (res.run_dir / "metrics.jsonl").exists() and (res.run_dir / "config.json").exists()
     assert (res.run_dir / "learning_curve.png").exists()
     assert res.state.seeds.episode_return.shape == (seeds, cfg.train.num_envs)
+    # The evaluator (compiled once per build) returns what the video renders: each seed's
+    # first episode's qpos [S, T, nq], beside the metrics the last row logged.
+    b = train_loop._build(cfg)
+    metrics, qpos = b.evaluate(res.state.seeds.agent)
+    assert qpos.shape == (seeds, cfg.train.eval_episode_length, b.eval_env.mj_model.nq)
+    assert np.isfinite(np.asarray(qpos)).all()
+    np.testing.assert_allclose(float(np.mean(metrics["return"])), last["eval/return"], rtol=1e-6)
     if seeds > 1:
         # Independent seeds: different per-seed parameters and evaluation returns.
         w = jax.tree.leaves(res.state.seeds.agent)[0]

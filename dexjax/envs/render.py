@@ -26,11 +26,14 @@ def _ensure_gl() -> None:
 
 
 def _qpos_frames(datas_or_states: Any) -> np.ndarray:
-    """``[T, nq]`` from an EnvState / mjx.Data with a leading time axis, or a sequence."""
+    """``[T, nq]`` from an EnvState / mjx.Data with a leading time axis, a sequence of them,
+    or the ``qpos`` array itself (``[T, nq]`` or ``[nq]``)."""
     if isinstance(datas_or_states, (list, tuple)):
         return np.stack([_qpos_frames(x).reshape(-1) for x in datas_or_states])
-    data = getattr(datas_or_states, "data", datas_or_states)
-    q = np.asarray(data.qpos)
+    if hasattr(datas_or_states, "qpos") or hasattr(datas_or_states, "obs"):
+        q = np.asarray(getattr(datas_or_states, "data", datas_or_states).qpos)
+    else:  # an array of joint positions
+        q = np.asarray(datas_or_states)
     return q[None] if q.ndim == 1 else q
 
 
@@ -41,7 +44,7 @@ def render(env, datas_or_states: Any, height: int = 240, width: int = 320,
     Args:
       env: a dexjax env (its ``mj_model`` is used).
       datas_or_states: ``EnvState`` or ``mjx.Data`` with a leading time axis ``[T, ...]``, a
-        single one, or a sequence of them.
+        single one, a sequence of them, or joint positions ``[T, nq]``.
       height, width: frame size in pixels.
       camera: camera name or id (the scenes define ``"fixed"``); -1 for the free camera.
     Returns:

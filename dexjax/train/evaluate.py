@@ -22,13 +22,17 @@ def eval_keys(seed: int, num_episodes: int) -> jax.Array:
                             num_episodes)
 
 
-def make_episode(env, length: int, action_fn: Callable, with_trajectory: bool = False):
+def make_episode(env, length: int, action_fn: Callable, with_trajectory: bool = False,
+                 record: Callable | None = None):
     """One evaluation episode of ``length`` steps (no auto-reset) on the raw ``env``.
 
     ``action_fn(policy, obs, key) -> action``. Returns ``episode(policy, reset_key, act_key)
     -> metrics`` with the summed reward ``return``, the mean and final task error, and, if
-    ``with_trajectory``, the ``EnvState`` of every step (for rendering).
+    ``with_trajectory``, also the ``EnvState`` of every step (for rendering), or, if
+    ``record`` is given, ``record(state)`` of every step (e.g. only ``qpos``: ``[T, nq]``).
     """
+    if with_trajectory and record is None:
+        record = lambda st: st  # noqa: E731
 
     def episode(policy, reset_key, act_key):
         state = env.reset(reset_key)
@@ -36,31 +40,39 @@ def make_episode(env, length: int, action_fn: Callable, with_trajectory: bool = 
         def body(st, k):
             nxt = env.step(st, action_fn(policy, st.obs, k))
             out = (nxt.reward, nxt.metrics["distance"])
-            return nxt, (out, nxt if with_trajectory else None)
+            return nxt, (out, None if record is None else record(nxt))
 
         last, ((rewards, dist), traj) = jax.lax.scan(body, state,
                                                     jax.random.split(act_key, length))
         metrics = {"return": rewards.sum(), "distance_mean": dist.mean(),
                    "distance_final": dist[-1]}
-        return (metrics, traj) if with_trajectory else metrics
+        return metrics if record is None else (metrics, traj)
 
     return episode
 
 
 def make_evaluator(env, agent, num_episodes: int, length: int, seed: int):
-    """Returns jitted ``(evaluate(agent_states[S]) -> metrics[S, E], evaluate_random() ->
-    metrics[E])`` of deterministic-policy and uniform-random episodes on fixed goals."""
+    """Returns jitted ``(evaluate, evaluate_random)`` on fixed goals.
+
+    ``evaluate(agent_states[S]) -> (metrics[S, E], qpos[S, T, nq])``: deterministic-policy
+    episodes, and the joint positions of each seed's first episode (what a video renders, so
+    the video costs no second compile of the episode). ``evaluate_random() -> metrics[E]``:
+    uniform-random actions, the reference of the normalised score.
+    """
     keys = eval_keys(seed, num_episodes)
     act_keys = jax.random.split(jax.random.fold_in(keys[0], 1), num_episodes)
     policy_ep = make_episode(env, length,
-                             lambda st, obs, k: agent.act(st, obs, k, True))
+                             lambda st, obs, k: agent.act(st, obs, k, True),
+                             record=lambda st: st.data.qpos)
     random_ep = make_episode(env, length,
                              lambda _, obs, k: jax.random.uniform(
                                  k, (env.action_size,), minval=-1.0, maxval=1.0))
 
     @jax.jit
     def evaluate(agent_states):
-        per_seed = lambda st: jax.vmap(policy_ep, in_axes=(None, 0, 0))(st, keys, act_keys)
+        def per_seed(st):
+            metrics, qpos = jax.vmap(policy_ep, in_axes=(None, 0, 0))(st, keys, act_keys)
+            return metrics, qpos[0]
         return jax.vmap(per_seed)(agent_states)
 
     @jax.jit

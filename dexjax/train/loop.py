@@ -177,6 +177,17 @@ def _build(cfg: Config) -> _Built:
     return built
 
 
+def run_chunk_placed(state: TrainState, train_step, length: int, shardings):
+    """``step_lib.run_chunk``, its output state relabelled with ``shardings`` (no copy).
+
+    XLA may return an equivalent but differently written sharding (on a one-device mesh a
+    split spec comes back as ``P()``); the next chunk would then miss ``run_chunk``'s cache
+    and compile the whole step a second time (measured: every run compiled twice before
+    session 12). ``sharding.place`` keeps the buffers (tested: same pointer)."""
+    state, metrics = step_lib.run_chunk(state, train_step, length)
+    return sharding.place(state, shardings), metrics
+
+
 def train(cfg: Config, resume: str | None = None) -> TrainResult:
     """Trains ``cfg`` (validated first) and returns a ``TrainResult``.
 
@@ -242,7 +253,7 @@ def train(cfg: Config, resume: str | None = None) -> TrainResult:
     try:
         for chunk in range(start_chunk, num_chunks):
             t0 = time.perf_counter()
-            state, metrics = step_lib.run_chunk(state, train_step, t.chunk_length)
+            state, metrics = run_chunk_placed(state, train_step, t.chunk_length, shardings)
             row = reduce_chunk(metrics)
             jax.block_until_ready(state)
             dt = time.perf_counter() - t0
@@ -252,10 +263,12 @@ def train(cfg: Config, resume: str | None = None) -> TrainResult:
                         "train/env_steps_per_s": steps_per_chunk * t.num_seeds / dt,
                         "train/chunk_seconds": dt, "eval/random_return": random_return})
             last = chunk == num_chunks - 1
-            if (chunk + 1) % t.eval_every == 0 or last:
-                row.update(ev.summarize(evaluate(state.seeds.agent)))
-            if main and t.video_every and ((chunk + 1) % t.video_every == 0 or last):
-                _write_video(cfg, eval_env, agent, state, run_dir / "videos" / f"{env_steps}.gif")
+            video = main and t.video_every and ((chunk + 1) % t.video_every == 0 or last)
+            if (chunk + 1) % t.eval_every == 0 or last or video:  # a video chunk evaluates
+                eval_metrics, qpos = evaluate(state.seeds.agent)
+                row.update(ev.summarize(eval_metrics))
+                if video:
+                    _write_video(cfg, eval_env, qpos[0], run_dir / "videos" / f"{env_steps}.gif")
             history.append(row)
             logger.log(env_steps, row)
             logger.progress(env_steps, {"return": row.get("eval/return",
@@ -288,17 +301,13 @@ class _NullLogger:
         pass
 
 
-def _write_video(cfg: Config, env, agent, state: TrainState, path: Path) -> None:
-    """Renders one deterministic evaluation episode of seed 0 to ``path`` (GIF)."""
+def _write_video(cfg: Config, env, qpos: jax.Array, path: Path) -> None:
+    """Renders ``qpos [T, nq]`` (seed 0's first evaluation episode, from ``evaluate``, so no
+    second compile of the episode) to ``path`` (GIF)."""
     from dexjax.envs import render
 
-    episode = ev.make_episode(env, cfg.train.eval_episode_length,
-                              lambda st, obs, k: agent.act(st, obs, k, True),
-                              with_trajectory=True)
-    keys = ev.eval_keys(cfg.train.seed, 1)
-    _, traj = jax.jit(episode)(unstack_seed(state.seeds.agent, 0), keys[0], keys[0])
     try:
-        frames = render.render(env, traj)
+        frames = render.render(env, np.asarray(qpos))
         path.parent.mkdir(parents=True, exist_ok=True)
         render.write_video(frames, path, fps=int(round(1.0 / cfg.env.ctrl_dt)))
     except Exception as e:  # rendering must never kill a training run

@@ -202,7 +202,7 @@ def train_from_config(cfg) -> Any:
                         "train/env_steps_per_s": steps_per_chunk * t.num_seeds / dt,
                         "train/chunk_seconds": dt, "eval/random_return": random_return})
             if (chunk + 1) % t.eval_every == 0 or chunk == num_chunks - 1:
-                row.update(ev.summarize(evaluate(carry.agent)))
+                row.update(ev.summarize(evaluate(carry.agent)[0]))
             history.append(row)
             logger.log(env_steps, row)
             logger.progress(env_steps, {"return": row.get("eval/return",
