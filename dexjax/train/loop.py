@@ -30,7 +30,7 @@ from dexjax.envs.wrappers import AutoReset
 from dexjax.train import evaluate as ev
 from dexjax.train import sharding
 from dexjax.train import step as step_lib
-from dexjax.train.state import TrainState, unstack_seed
+from dexjax.train.state import TrainState
 
 
 @dataclasses.dataclass
@@ -229,8 +229,7 @@ def train(cfg: Config, resume: str | None = None) -> TrainResult:
 
     t = cfg.train
     built = _build(cfg)
-    eval_env, agent, evaluate, evaluate_random = (built.eval_env, built.agent, built.evaluate,
-                                                  built.evaluate_random)
+    eval_env, evaluate, evaluate_random = built.eval_env, built.evaluate, built.evaluate_random
     shardings, train_step = built.shardings, built.train_step
     state = sharding.init_sharded(built.init, jax.random.PRNGKey(t.seed), shardings)
     steps_per_chunk = t.chunk_length * t.num_envs
