@@ -181,9 +181,12 @@ def run_chunk_placed(state: TrainState, train_step, length: int, shardings):
     """``step_lib.run_chunk``, its output state relabelled with ``shardings`` (no copy).
 
     XLA may return an equivalent but differently written sharding (on a one-device mesh a
-    split spec comes back as ``P()``); the next chunk would then miss ``run_chunk``'s cache
-    and compile the whole step a second time (measured: every run compiled twice before
-    session 12). ``sharding.place`` keeps the buffers (tested: same pointer)."""
+    split spec comes back as ``P()``); the next chunk then missed ``run_chunk``'s dispatch
+    cache and made it a second entry. Measured (2-core CPU, tiny HVAT config, session 12):
+    that miss re-dispatched without recompiling (second chunk 0.13 s before, 0.06 s after;
+    the first, compiling, 136-140 s either way), so the gain is small; what matters is that
+    ``run_chunk._cache_size()`` now stays 1, which the no-retrace test can check. The buffers
+    are kept (``sharding.place`` relabels; tested: same pointer)."""
     state, metrics = step_lib.run_chunk(state, train_step, length)
     return sharding.place(state, shardings), metrics
 
