@@ -26,3 +26,14 @@ _cache = os.environ.get("JAX_COMPILATION_CACHE_DIR",
 jax.config.update("jax_compilation_cache_dir", _cache)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+# The two xdist workers take whole files (`--dist loadfile`) in collection order, so the
+# longest files go first (longest-processing-time-first): alphabetically test_train.py, the
+# longest (~370 s of ~1250 s on 2 cores, session 12), came last and ran alone at the end.
+_LONGEST_FIRST = ("test_train.py", "test_envs.py", "test_planner.py", "test_dynamics.py",
+                  "test_sac.py", "test_ppo.py")
+
+
+def pytest_collection_modifyitems(session, config, items):
+    rank = {name: i for i, name in enumerate(_LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable within a file
