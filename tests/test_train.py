@@ -52,8 +52,8 @@ def built():
 
 
 def _chunk(state, train_step, n):
-    # The trainer's chunk: the state keeps its placement, so no chunk after the first
-    # compiles again (test_no_retrace_and_determinism).
+    # The trainer's chunk: the state keeps its placement, so no chunk after the first makes
+    # a second run_chunk cache entry (test_no_retrace_and_determinism).
     placement = jax.tree.map(lambda x: x.sharding, state)
     return train_loop.run_chunk_placed(state, train_step, n, placement)
 

@@ -265,11 +265,13 @@ def train(cfg: Config, resume: str | None = None) -> TrainResult:
                         "train/env_steps_per_s": steps_per_chunk * t.num_seeds / dt,
                         "train/chunk_seconds": dt, "eval/random_return": random_return})
             last = chunk == num_chunks - 1
-            video = main and t.video_every and ((chunk + 1) % t.video_every == 0 or last)
-            if (chunk + 1) % t.eval_every == 0 or last or video:  # a video chunk evaluates
+            # A video chunk evaluates too (every process: evaluate is one program over the
+            # mesh); process 0 writes the video.
+            video = bool(t.video_every) and ((chunk + 1) % t.video_every == 0 or last)
+            if (chunk + 1) % t.eval_every == 0 or last or video:
                 eval_metrics, qpos = evaluate(state.seeds.agent)
                 row.update(ev.summarize(eval_metrics))
-                if video:
+                if video and main:
                     _write_video(cfg, eval_env, qpos[0], run_dir / "videos" / f"{env_steps}.gif")
             history.append(row)
             logger.log(env_steps, row)
