@@ -77,6 +77,9 @@ def test_no_retrace_and_determinism(built):
     assert not np.array_equal(np.asarray(m1["env/reward"]), np.asarray(m1c["env/reward"]))
 
 
+# Slow-marked in session 12 (60-95 s: its own single-step compile) for CI's 15 minutes; the
+# resume test still checks a run split across chunks against an uninterrupted one.
+@pytest.mark.slow
 def test_scan_equals_python_loop(built):
     cfg, _, init, train_step = built
     s_scan, m_scan = _chunk(init(jax.random.PRNGKey(3)), train_step, 8)
