@@ -39,7 +39,7 @@ class Bundle:
                 out = dict(s=st.s, obs=st.obs, reward=st.reward, truncated=st.truncated,
                            terminated=st.terminated, final_obs=st.info["final_obs"],
                            final_s=st.info["final_s"], goal=st.goal, step=st.step,
-                           metrics=st.metrics)
+                           metrics=st.metrics, x=jax.vmap(self.base.physics_state)(st))
                 return st, out
             return jax.lax.scan(body, st, actions)
 
@@ -57,14 +57,25 @@ class Bundle:
         self.random_final, self.random_traj = self.rollout(bad, self.random_actions)
 
 
+_BUNDLES: dict[str, Bundle] = {}
+
+
+def _bundle(task):
+    """One Bundle (one rollout compile) per task for the whole module."""
+    if task not in _BUNDLES:
+        _BUNDLES[task] = Bundle(task)
+    return _BUNDLES[task]
+
+
 @pytest.fixture(scope="module", params=list(E.TASKS))
 def bundle(request):
-    return Bundle(request.param)
+    return _bundle(request.param)
 
 
 @pytest.fixture(scope="module")
 def pointer_bundle():
-    return Bundle("pointer")
+    yield _bundle("pointer")
+    _BUNDLES.clear()
 
 
 # ---------------------------------------------------------------------- contract
@@ -265,30 +276,35 @@ def test_physics_dynamics_matches_step_and_jacobian_is_finite():
     assert np.all(np.isfinite(jx)) and np.all(np.isfinite(ju)) and np.abs(ju).max() > 0
 
 
-# reach is slow-marked (~30 s of compile): pointer exercises the hand and the pointer blocks
+# reach is slow-marked (~20 s of compile): pointer exercises the hand and the pointer blocks
 # of hand.x_from_s; the train tests plan on reach with it.
 @pytest.mark.parametrize("task", [pytest.param("reach", marks=pytest.mark.slow), "pointer"])
 def test_true_model_step_reproduces_env_step(task):
     # The simulator as a model of s (train.hvat_dynamics="true"): from s_t alone (the physics
-    # state rebuilt by hand.x_from_s), one step under a_t must give env.step's s_{t+1}.
-    env = E.make(task, episode_length=50, sim_substeps=2)
-    T = 12
-    acts = jax.random.uniform(jax.random.PRNGKey(1), (T, 6), minval=-1.0, maxval=1.0)
-
-    def body(st, a):
-        nxt = env.step(st, a)
-        return nxt, (st.s, env.physics_state(st), nxt.s)
-
-    _, (s, x, s_next) = jax.jit(lambda st: jax.lax.scan(body, st, acts))(
-        env.reset(jax.random.PRNGKey(0)))
+    # state rebuilt by hand.x_from_s), one step under a_{t+1} must give the rollout's s_{t+1}.
+    # Reuses the module's random rollout (no second compile of the env step).
+    b = _bundle(task)
+    env, tr = b.base, b.random_traj
+    s, x = np.asarray(tr["s"]), np.asarray(tr["x"])
     nqv = env.hand.mj_model.nq + env.hand.mj_model.nv
-    x_rebuilt = jax.vmap(env.hand.x_from_s)(s)
-    np.testing.assert_allclose(x_rebuilt[:, :nqv], x[:, :nqv], atol=1e-5)
-    assert np.all(np.asarray(x_rebuilt[:, nqv:]) == 0.0)  # no warm start in s
-    pred = jax.jit(jax.vmap(lambda a, b: env.true_model_step((), a, b)))(s, acts)
+    x_rebuilt = np.asarray(jax.jit(jax.vmap(jax.vmap(env.hand.x_from_s)))(s))
+    if env.hand.has_pointer:  # s holds the pointer angle as cos / sin: equal modulo 2 pi
+        k = env.hand.pointer_qpos
+        x = x.copy()
+        x[..., k] = x_rebuilt[..., k] + (x[..., k] - x_rebuilt[..., k] + np.pi) % (2 * np.pi) - np.pi
+    np.testing.assert_allclose(x_rebuilt[..., :nqv], x[..., :nqv], atol=1e-5)
+    assert np.all(x_rebuilt[..., nqv:] == 0.0)  # no warm start in s
+    # 12 transitions inside episodes (no auto-reset between t and t + 1); envs 0-3 carry the
+    # NaN / out-of-range actions and the non-finite start.
+    ended = (np.asarray(tr["truncated"]) > 0) | (np.asarray(tr["terminated"]) > 0)
+    pairs = [(t, i) for t, i in zip(range(3, 190, 16), range(4, 16)) if not ended[t + 1, i]]
+    assert len(pairs) >= 10
+    ts, envs = np.array(pairs).T
+    acts = np.asarray(b.random_actions)[ts + 1, envs]
+    pred = jax.jit(jax.vmap(lambda a, u: env.true_model_step((), a, u)))(s[ts, envs], acts)
     # 1e-4: a contact step may differ by the solver's residual from the warm start s omits.
-    np.testing.assert_allclose(pred, s_next, atol=1e-4)
-    assert float(jnp.abs(s_next - s).max()) > 1e-2  # the states do move
+    np.testing.assert_allclose(pred, s[ts + 1, envs], atol=1e-4)
+    assert float(np.abs(s[ts + 1, envs] - s[ts, envs]).max()) > 1e-2  # the states do move
 
 
 # ---------------------------------------------------------------------- brax, render
