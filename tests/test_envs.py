@@ -291,7 +291,8 @@ def test_true_model_step_reproduces_env_step(task):
     if env.hand.has_pointer:  # s holds the pointer angle as cos / sin: equal modulo 2 pi
         k = env.hand.pointer_qpos
         x = x.copy()
-        x[..., k] = x_rebuilt[..., k] + (x[..., k] - x_rebuilt[..., k] + np.pi) % (2 * np.pi) - np.pi
+        wrapped = (x[..., k] - x_rebuilt[..., k] + np.pi) % (2 * np.pi) - np.pi
+        x[..., k] = x_rebuilt[..., k] + wrapped
     np.testing.assert_allclose(x_rebuilt[..., :nqv], x[..., :nqv], atol=1e-5)
     assert np.all(x_rebuilt[..., nqv:] == 0.0)  # no warm start in s
     # 12 transitions inside episodes (no auto-reset between t and t + 1); envs 0-3 carry the
