@@ -6,6 +6,7 @@ T vmapped AutoReset steps from given start states) plus a batched reset; every t
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -57,14 +58,10 @@ class Bundle:
         self.random_final, self.random_traj = self.rollout(bad, self.random_actions)
 
 
-_BUNDLES: dict[str, Bundle] = {}
-
-
+@functools.cache
 def _bundle(task):
-    """One Bundle (one rollout compile) per task for the whole module."""
-    if task not in _BUNDLES:
-        _BUNDLES[task] = Bundle(task)
-    return _BUNDLES[task]
+    """One Bundle (one rollout compile) per task, shared by every test of the module."""
+    return Bundle(task)
 
 
 @pytest.fixture(scope="module", params=list(E.TASKS))
@@ -74,8 +71,7 @@ def bundle(request):
 
 @pytest.fixture(scope="module")
 def pointer_bundle():
-    yield _bundle("pointer")
-    _BUNDLES.clear()
+    return _bundle("pointer")
 
 
 # ---------------------------------------------------------------------- contract
