@@ -129,7 +129,8 @@ def _load_partial(path: Path, carry):
 
 def oracle(env_cfg: EnvConfig, seed: int, episodes: int, length: int, horizon: int = 10,
            iterations: int = 20, force: bool = False, cache_dir: Path | None = None,
-           segment: int = 50, max_segments: int | None = None) -> dict | None:
+           segment: int = 50, max_segments: int | None = None,
+           batch_mode: str = "auto") -> dict | None:
     """Mean iLQR-MPC return on the trainer's evaluation episodes (cached, resumable).
 
     The episodes run in segments of ``segment_length(length, segment)`` control steps (one
@@ -146,6 +147,10 @@ def oracle(env_cfg: EnvConfig, seed: int, episodes: int, length: int, horizon: i
       force: recompute even if cached (and drop a partial result).
       segment: control steps per compiled segment (at most).
       max_segments: stop after this many segments in this call (partial saved; returns None).
+      batch_mode: how the episodes are batched (``planner.batch_solver``): ``"auto"`` runs them
+        one after another with ``lax.map`` on a single CPU device (a vmapped batch hangs
+        there, see the comment below) and as one ``vmap`` elsewhere; results agree to float
+        rounding either way, so the cache key does not include it.
 
     Returns:
       dict with ``return`` (mean), ``returns`` (per episode), ``random_return`` (uniform random
@@ -153,6 +158,7 @@ def oracle(env_cfg: EnvConfig, seed: int, episodes: int, length: int, horizon: i
       ``None`` when stopped by ``max_segments`` before the end.
     """
     from dexjax import envs
+    from dexjax.planner import batch_solver
     from dexjax.train import evaluate as ev
 
     path = cache_path(env_cfg, seed, episodes, length, horizon, iterations, cache_dir)
@@ -164,7 +170,13 @@ def oracle(env_cfg: EnvConfig, seed: int, episodes: int, length: int, horizon: i
     keys = ev.eval_keys(seed, episodes)
     start, body = make_mpc(env, pcfg)
     seg = segment_length(length, segment)
-    run = jax.jit(jax.vmap(lambda c: jax.lax.scan(body, c, None, length=seg)))
+    # Episodes one after another (``lax.map``) on a single CPU device, batched elsewhere: the
+    # vmapped MPC (4 episodes x iLQR-on-MJX while loops) never returns from its first segment
+    # under jax 0.10.2's CPU runtime (every worker thread idle, the caller blocked in
+    # ``Execute``; 8 of 8 tries in session 15, with and without async dispatch, multi-threaded
+    # Eigen, XNNPACK or the thunk runtime), while one episode at a time completes.
+    run = jax.jit(batch_solver(lambda c: jax.lax.scan(body, c, None, length=seg),
+                               mode=batch_mode))
     t0 = time.perf_counter()
     carry = jax.jit(jax.vmap(start))(keys)
     outs = {"reward": np.zeros((episodes, 0), np.float32),
