@@ -190,6 +190,11 @@ class SACConfig:
     """Polyak factor of the target value network."""
     confidence_weighting: bool = True
     """Weight the HVAT critic loss by the model's confidence (eq. 20); False is an ablation."""
+    confidence_threshold: float = 0.0
+    """HVAT rows whose stored confidence is below this are dropped from every loss (critic,
+    value, policy) and from the denominator, as if not sampled; 0 keeps every row (the paper).
+    An extension, not in the paper: as the ensemble's confidence on the plans falls, the
+    effective HVAT share of each batch falls with it (see ``make_loss_batch``)."""
     normalize_observations: bool = True
     """Running mean/std observation normalisation kept in the state."""
 
@@ -449,6 +454,7 @@ class Config:
         _positive("sac.init_temperature", s.init_temperature)
         if not 0.0 < s.tau <= 1.0:
             raise ValueError(f"sac.tau must be in (0, 1], got {s.tau}")
+        _unit_interval("sac.confidence_threshold", s.confidence_threshold)
 
         _validate_baselines(self.ddpg, self.ppo)
 

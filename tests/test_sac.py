@@ -185,6 +185,39 @@ def test_conf_zero_gives_sample_zero_gradient(small_state):
     np.testing.assert_array_equal(sac.make_loss_batch(off, real, hvat, 1.0).critic_weight, 1.0)
 
 
+def test_confidence_threshold_drops_rows_as_if_not_sampled(small_state):
+    """Oracle: with threshold 0.5, a batch with HVAT confs [0.9, 0.2, 0.6] gives exactly the
+    losses of the same batch without the 0.2 row (critic weighted by conf, value and policy
+    plain), and ``hvat_kept`` = 2/3; threshold 0 (the default) keeps every row."""
+    real = _transitions(jax.random.PRNGKey(1), 5)
+    hvat = _transitions(jax.random.PRNGKey(2), 3).replace(conf=jnp.array([0.9, 0.2, 0.6]))
+    kept = jax.tree_util.tree_map(lambda x: x[jnp.array([0, 2])], hvat)
+    thr = small_state.replace(cfg=SACConfig(hidden_sizes=(8, 8), confidence_threshold=0.5))
+    b_thr = sac.make_loss_batch(thr, real, hvat, 1.0)
+    b_ref = sac.make_loss_batch(small_state, real, kept, 1.0)
+    np.testing.assert_array_equal(b_thr.mask, [1, 1, 1, 1, 1, 1, 0, 1])
+    np.testing.assert_allclose(b_thr.critic_weight, [1, 1, 1, 1, 1, 0.9, 0, 0.6], rtol=1e-6)
+    np.testing.assert_allclose(_critic(thr, b_thr), _critic(small_state, b_ref), rtol=1e-6)
+    key = jax.random.PRNGKey(3)
+    _, m_thr = sac.update_step(thr, real, hvat, key)
+    _, m_ref = sac.update_step(small_state, real, kept, key)
+    # The policy sample differs per row position, so compare what does not depend on it.
+    np.testing.assert_allclose(m_thr["critic_loss"], m_ref["critic_loss"], rtol=1e-6)
+    np.testing.assert_allclose(m_thr["hvat_kept"], 2 / 3, rtol=1e-6)
+    np.testing.assert_allclose(m_ref["hvat_kept"], 1.0)
+    # The policy loss gets no gradient through the dropped row's observation.
+    nets = make_networks(thr.cfg.hidden_sizes, 2)
+    g_obs = jax.grad(lambda o: losses.actor_loss(
+        thr.actor_params, b_thr._replace(obs=o), key, critic_params=thr.critic_params,
+        log_alpha=thr.log_alpha, networks=nets)[0])(b_thr.obs)
+    np.testing.assert_array_equal(g_obs[6], 0.0)
+    assert np.all(np.abs(g_obs[5]) > 0) and np.all(np.abs(g_obs[7]) > 0)
+    np.testing.assert_array_equal(sac.make_loss_batch(small_state, real, hvat, 1.0).mask, 1.0)
+    with pytest.raises(ValueError, match="sac.confidence_threshold"):
+        from dexjax.config import Config
+        Config(sac=SACConfig(confidence_threshold=1.5)).validate()
+
+
 # ------------------------------------------------------------------ value (eq. 22) and actor
 def test_value_loss_hand_computed_real_and_hvat():
     # min Q(s, a) = a (linear critic); V = 0.5; alpha = 1; actor N(0.2, e^-1) squashed.

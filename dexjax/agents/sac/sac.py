@@ -148,7 +148,9 @@ def act(state: SACState, obs: jax.Array, key: jax.Array, deterministic: bool = F
 def make_loss_batch(state: SACState, real: Transition, hvat: Transition | None,
                     hvat_valid) -> losses.LossBatch:
     """Concatenates real ``[B_r]`` and HVAT ``[B_h]`` rows, normalises observations and sets
-    the per-row flags and weights (see ``losses`` for the combination rule)."""
+    the per-row flags and weights (see ``losses`` for the combination rule). An HVAT row's
+    mask is ``hvat_valid``, times ``conf >= cfg.confidence_threshold`` when that threshold is
+    positive (a dropped row leaves every loss and its denominator)."""
     cfg = state.cfg
     norm = functools.partial(_normalize, state.obs_stats, enabled=cfg.normalize_observations)
     f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
@@ -158,8 +160,11 @@ def make_loss_batch(state: SACState, real: Transition, hvat: Transition | None,
     ones_r = jnp.ones((b_r,), jnp.float32)
     if len(parts) == 2:
         b_h = hvat.reward.shape[0]
+        conf = jnp.clip(f32(hvat.conf), 0.0, 1.0)
         valid = jnp.broadcast_to(f32(hvat_valid), (b_h,))
-        w_h = valid * (jnp.clip(f32(hvat.conf), 0.0, 1.0) if cfg.confidence_weighting else 1.0)
+        if cfg.confidence_threshold > 0.0:
+            valid = valid * (conf >= cfg.confidence_threshold)
+        w_h = valid * (conf if cfg.confidence_weighting else 1.0)
         flag = jnp.concatenate([0.0 * ones_r, jnp.ones((b_h,), jnp.float32)])
         mask = jnp.concatenate([ones_r, valid])
         weight = jnp.concatenate([ones_r, w_h])
@@ -170,6 +175,13 @@ def make_loss_batch(state: SACState, real: Transition, hvat: Transition | None,
                             next_obs=norm(cat(lambda p: p.next_obs)),
                             terminated=cat(lambda p: p.terminated), hvat=flag, mask=mask,
                             critic_weight=weight)
+
+
+def _hvat_kept(batch: losses.LossBatch) -> jax.Array:
+    """Share of the HVAT rows that enter the losses (mask > 0); 0 without HVAT rows."""
+    if batch.hvat is None:
+        return jnp.zeros(())
+    return jnp.sum(batch.hvat * (batch.mask > 0)) / jnp.maximum(jnp.sum(batch.hvat), 1.0)
 
 
 def update_step(state: SACState, real: Transition, hvat: Transition | None, key: jax.Array,
@@ -222,7 +234,8 @@ def update_step(state: SACState, real: Transition, hvat: Transition | None, key:
     metrics = {"critic_loss": l_c, "value_loss": l_v, "actor_loss": l_a,
                "temperature_loss": l_t, "alpha": jnp.exp(state.log_alpha),
                "entropy": aux_a["entropy"], "q1": aux_c["q1"], "q_target": aux_c["q_target"],
-               "v": aux_v["v"], "hvat_valid": jnp.asarray(hvat_valid, jnp.float32).mean()}
+               "v": aux_v["v"], "hvat_valid": jnp.asarray(hvat_valid, jnp.float32).mean(),
+               "hvat_kept": _hvat_kept(batch)}
     return new_state, metrics
 
 
