@@ -190,6 +190,10 @@ class SACConfig:
     """Polyak factor of the target value network."""
     confidence_weighting: bool = True
     """Weight the HVAT critic loss by the model's confidence (eq. 20); False is an ablation."""
+    hvat_value_mix: float = 0.5
+    """Weight of ``Q(s, a_hvat)`` in the value target on HVAT rows: 0.5 is eq. 22's
+    ``1/2 (Q(s, a') + Q(s, a_hvat))`` (the paper), 0 the plain SAC-v1 target ``Q(s, a')``
+    there too (an ablation, not in the paper)."""
     confidence_threshold: float = 0.0
     """HVAT rows whose stored confidence is below this are dropped from every loss (critic,
     value, policy) and from the denominator, as if not sampled; 0 keeps every row (the paper).
@@ -455,6 +459,7 @@ class Config:
         if not 0.0 < s.tau <= 1.0:
             raise ValueError(f"sac.tau must be in (0, 1], got {s.tau}")
         _unit_interval("sac.confidence_threshold", s.confidence_threshold)
+        _unit_interval("sac.hvat_value_mix", s.hvat_value_mix)
 
         _validate_baselines(self.ddpg, self.ppo)
 

@@ -218,6 +218,28 @@ def test_confidence_threshold_drops_rows_as_if_not_sampled(small_state):
         Config(sac=SACConfig(confidence_threshold=1.5)).validate()
 
 
+def test_hvat_value_mix_reaches_the_update(small_state):
+    """``sac.hvat_value_mix`` is the value target's weight on ``Q(s, a_hvat)`` in
+    ``update_step`` (the formula itself: ``test_value_loss_hand_computed_real_and_hvat``):
+    changing it changes only the value loss, and without HVAT rows it changes nothing."""
+    from dexjax.config import Config
+    real = _transitions(jax.random.PRNGKey(1), 5)
+    hvat = _transitions(jax.random.PRNGKey(2), 3)
+    key = jax.random.PRNGKey(3)
+    m = {w: sac.update_step(small_state.replace(cfg=SACConfig(hidden_sizes=(8, 8),
+                                                              hvat_value_mix=w)),
+                            real, hvat, key)[1] for w in (0.0, 0.5)}
+    assert abs(float(m[0.0]["value_loss"]) - float(m[0.5]["value_loss"])) > 1e-6
+    np.testing.assert_allclose(m[0.0]["critic_loss"], m[0.5]["critic_loss"], rtol=1e-6)
+    np.testing.assert_allclose(m[0.0]["actor_loss"], m[0.5]["actor_loss"], rtol=1e-6)
+    no_h = {w: sac.update_step(small_state.replace(cfg=SACConfig(hidden_sizes=(8, 8),
+                                                                 hvat_value_mix=w)),
+                               real, None, key)[1]["value_loss"] for w in (0.0, 0.5)}
+    np.testing.assert_allclose(no_h[0.0], no_h[0.5], rtol=1e-6)
+    with pytest.raises(ValueError, match="sac.hvat_value_mix"):
+        Config(sac=SACConfig(hvat_value_mix=-0.1)).validate()
+
+
 # ------------------------------------------------------------------ value (eq. 22) and actor
 def test_value_loss_hand_computed_real_and_hvat():
     # min Q(s, a) = a (linear critic); V = 0.5; alpha = 1; actor N(0.2, e^-1) squashed.
@@ -232,6 +254,15 @@ def test_value_loss_hand_computed_real_and_hvat():
     a, logp = _ref_sample(key, 2, 0.2, -1.0)
     v_hat = np.array([a[0] - logp[0], 0.5 * (a[1] - 0.6) - logp[1]])
     np.testing.assert_allclose(loss, np.mean(0.5 * (0.5 - v_hat) ** 2), rtol=1e-5)
+    # hvat_value_mix w: V_hat = (1 - w) a' + w a_hvat - log pi(a') on the HVAT row; w = 0 is
+    # the plain SAC-v1 target on every row.
+    for w in (0.0, 1.0):
+        loss_w, _ = losses.value_loss(
+            _const_value(0.5), b, key, actor_params=_const_actor(0.2, -1.0),
+            critic_params=_linear_critic(), log_alpha=jnp.zeros(()), networks=NETS,
+            data_weight=w)
+        v_w = np.array([a[0] - logp[0], (1 - w) * a[1] + w * -0.6 - logp[1]])
+        np.testing.assert_allclose(loss_w, np.mean(0.5 * (0.5 - v_w) ** 2), rtol=1e-5)
 
 
 def test_value_loss_from_the_other_losses_outputs_equals_sampling_its_own():

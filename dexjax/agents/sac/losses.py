@@ -87,11 +87,13 @@ class PolicyTargets(NamedTuple):
 
 
 def value_loss(value_params, batch: LossBatch, key, *, actor_params, critic_params,
-               log_alpha, networks: Networks, targets: PolicyTargets | None = None):
+               log_alpha, networks: Networks, targets: PolicyTargets | None = None,
+               data_weight: float = 0.5):
     """Value loss: SAC-v1 target on real rows, eq. 22 on HVAT rows.
 
     Real: ``V_hat = min Q(s, a') - alpha log pi(a'|s)``, ``a' ~ pi``;
-    HVAT: ``V_hat = 1/2 (min Q(s, a') + min Q(s, a_hvat)) - alpha log pi(a'|s)``.
+    HVAT: ``V_hat = (1 - w) min Q(s, a') + w min Q(s, a_hvat) - alpha log pi(a'|s)`` with
+    ``w = data_weight``: 0.5 is eq. 22 (the paper), 0 the plain SAC-v1 target on HVAT rows too.
     ``l = 1/2 (V(s) - V_hat)^2``.
 
     ``targets``: the actor loss's sample and the critic loss's ``Q(s, a_data)`` of the same
@@ -112,7 +114,8 @@ def value_loss(value_params, batch: LossBatch, key, *, actor_params, critic_para
     if batch.hvat is None:
         q_mix = q_pi
     else:
-        q_mix = jnp.where(batch.hvat > 0, 0.5 * (q_pi + q_data), q_pi)
+        q_mix = jnp.where(batch.hvat > 0, (1.0 - data_weight) * q_pi + data_weight * q_data,
+                          q_pi)
     v_hat = sg(q_mix - alpha * log_pi)
     v = networks.value(value_params, batch.obs)
     loss = _weighted_mean(batch.mask, 0.5 * (v - v_hat) ** 2, batch.mask)

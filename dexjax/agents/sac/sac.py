@@ -207,7 +207,7 @@ def update_step(state: SACState, real: Transition, hvat: Transition | None, key:
     (l_v, aux_v), g_v = grad(losses.value_loss)(
         state.value_params, batch, None, actor_params=state.actor_params,
         critic_params=state.critic_params, log_alpha=state.log_alpha, networks=nets,
-        targets=targets)
+        targets=targets, data_weight=cfg.hvat_value_mix)
 
     def apply(tx, g, opt_state, params):
         updates, opt_state = tx.update(g, opt_state, params)
