@@ -13,7 +13,7 @@ import pytest
 from dexjax.agents import sac
 from dexjax.agents.sac import losses
 from dexjax.agents.sac.networks import make_networks, sample_tanh_gaussian
-from dexjax.config import SACConfig
+from dexjax.config import Config, SACConfig
 from dexjax.types import Transition
 
 L = losses.LossBatch
@@ -214,7 +214,6 @@ def test_confidence_threshold_drops_rows_as_if_not_sampled(small_state):
     assert np.all(np.abs(g_obs[5]) > 0) and np.all(np.abs(g_obs[7]) > 0)
     np.testing.assert_array_equal(sac.make_loss_batch(small_state, real, hvat, 1.0).mask, 1.0)
     with pytest.raises(ValueError, match="sac.confidence_threshold"):
-        from dexjax.config import Config
         Config(sac=SACConfig(confidence_threshold=1.5)).validate()
 
 
@@ -222,7 +221,6 @@ def test_hvat_value_mix_reaches_the_update(small_state):
     """``sac.hvat_value_mix`` is the value target's weight on ``Q(s, a_hvat)`` in
     ``update_step`` (the formula itself: ``test_value_loss_hand_computed_real_and_hvat``):
     changing it changes only the value loss, and without HVAT rows it changes nothing."""
-    from dexjax.config import Config
     real = _transitions(jax.random.PRNGKey(1), 5)
     hvat = _transitions(jax.random.PRNGKey(2), 3)
     key = jax.random.PRNGKey(3)

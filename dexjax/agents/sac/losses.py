@@ -37,7 +37,8 @@ class LossBatch(NamedTuple):
       obs, next_obs: ``[B, o]``; action: ``[B, a]``; reward, terminated: ``[B]``.
       hvat: ``[B]`` 1.0 on HVAT rows (selects eq. 22's value target), 0.0 on real rows; None
         when the batch has no HVAT rows (plain SAC: ``Q(s, a_data)`` is then never computed).
-      mask: ``[B]`` 1.0 on real rows, ``hvat_valid`` on HVAT rows.
+      mask: ``[B]`` 1.0 on real rows, ``hvat_valid`` on HVAT rows (0 on the rows that
+        ``sac.confidence_threshold`` drops, see ``sac.make_loss_batch``).
       critic_weight: ``[B]`` ``mask * conf`` on HVAT rows when confidence weighting is on,
         else ``mask`` (eq. 20).
     """
