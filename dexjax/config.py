@@ -299,6 +299,11 @@ class TrainConfig:
     error on real transitions for reference. Costs ``plan_batch * (horizon + 1)`` simulator
     steps a round; changes no training state or random stream. Needs ``env.impl="jax"``;
     no-op with ``hvat_dynamics="true"``."""
+    hvat_start_steps: int = 0
+    """Environment steps (per seed) before the first HVAT round; 0 (the paper) plans from the
+    end of warm-up on. Not in the paper: a later start lets the ensemble train on more real
+    data before its plans enter the critic's batches (the model still trains from the start;
+    until then every minibatch row is real)."""
     seed: int = 0
     """Root PRNG seed."""
     num_seeds: int = 1
@@ -493,12 +498,16 @@ class Config:
                      "chunk_length", "eval_every", "eval_episodes", "eval_episode_length",
                      "max_checkpoints"):
             _positive_int(f"train.{name}", getattr(t, name))
-        for name in ("warmup_steps", "video_every", "checkpoint_every"):
+        for name in ("warmup_steps", "hvat_start_steps", "video_every", "checkpoint_every"):
             if getattr(t, name) < 0:
                 raise ValueError(f"train.{name} must be >= 0, got {getattr(t, name)}")
         if t.total_env_steps < t.num_envs:
             raise ValueError(f"train.total_env_steps ({t.total_env_steps}) must be >= "
                              f"train.num_envs ({t.num_envs})")
+        if t.hvat and t.hvat_start_steps >= t.total_env_steps:
+            raise ValueError(f"train.hvat_start_steps ({t.hvat_start_steps}) must be below "
+                             f"train.total_env_steps ({t.total_env_steps}): no HVAT round would "
+                             "run (use train.hvat=False for plain SAC)")
         _validate_parallel(self.parallel, t)
         return self
 

@@ -109,6 +109,31 @@ def test_hvat_writes_finite_confident_transitions(built):
     assert float(np.asarray(m["hvat/rounds"]).sum()) > 0
 
 
+def test_hvat_start_steps_delays_the_first_round(built):
+    # train.hvat_start_steps=40 with 4 envs: no HVAT round before train step 10 (the default
+    # plans from step 6 on, every 3 steps once learning and the model has had a round); the
+    # HVAT buffer stays empty until then, and rounds run after it.
+    cfg, _, init, train_step = built
+    per_step = lambda m: np.asarray(m["hvat/rounds"]).sum(axis=-1)  # [8]
+    s = init(jax.random.PRNGKey(0))
+    s, m = _chunk(s, train_step, 8)
+    assert int(s.seeds.hvat.size[0]) > 0 and per_step(m)[6] > 0  # the default: a round at 6
+    cfg_l = cfg.replace(**{"train.hvat_start_steps": 40}).validate()
+    b_l = train_loop._build(cfg_l)
+    from dexjax.train import sharding
+
+    s_l = sharding.init_sharded(b_l.init, jax.random.PRNGKey(0), b_l.shardings)
+    s_l, m1 = _chunk(s_l, b_l.train_step, 8)
+    assert int(s_l.seeds.hvat.size[0]) == 0 and per_step(m1).sum() == 0
+    s_l, m2 = _chunk(s_l, b_l.train_step, 8)  # steps 8-15: rounds at 12 and 15 only
+    np.testing.assert_array_equal(np.flatnonzero(per_step(m2)) + 8, [12, 15])
+    assert int(s_l.seeds.hvat.size[0]) == 2 * cfg.train.plan_batch * cfg.planner.horizon
+    with pytest.raises(ValueError, match="train.hvat_start_steps"):
+        cfg.replace(**{"train.hvat_start_steps": cfg.train.total_env_steps}).validate()
+    with pytest.raises(ValueError, match="train.hvat_start_steps"):
+        cfg.replace(**{"train.hvat_start_steps": -1}).validate()
+
+
 # Slow-marked in session 11 (335 s: the iLQR through MJX compiles on CPU; a diagnostic mode,
 # train.hvat_dynamics="true"; kept out of the default run for its 15-minute budget).
 @pytest.mark.slow

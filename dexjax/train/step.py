@@ -373,6 +373,7 @@ def make(cfg: Config, env) -> tuple[Callable, Callable]:
 
     # ------------------------------------------------------------------ the step
     warmup_train_steps = -(-t.warmup_steps // N)
+    hvat_start_train_steps = -(-t.hvat_start_steps // N)
     min_fill = max(sac_batch, cfg.dynamics.batch_size if use_model else 0)
 
     def train_step(ts: TrainState):
@@ -384,6 +385,8 @@ def make(cfg: Config, env) -> tuple[Callable, Callable]:
         metrics = dict(m_act)
         if t.hvat:
             do_plan = jnp.logical_and(learning, step % t.plan_every == 0)
+            if t.hvat_start_steps > 0:  # train.hvat_start_steps (not in the paper)
+                do_plan = jnp.logical_and(do_plan, step >= hvat_start_train_steps)
         if use_model:
             do_model = jnp.logical_and(learning, step % t.model_update_every == 0)
             seeds, m_dyn = _cond_or_zeros(do_model, _per_seed(model_seed, S), seeds)
