@@ -54,6 +54,8 @@ def test_frozen():
     ({"train.hvat_dynamics": "oracle"}, "train.hvat_dynamics"),
     ({"train.hvat_dynamics": "true", "env.impl": "warp"}, "train.hvat_dynamics"),
     ({"train.hvat_diagnostics": True, "env.impl": "warp"}, "train.hvat_diagnostics"),
+    ({"train.hvat_start_steps": -1}, "train.hvat_start_steps"),
+    ({"train.hvat_start_steps": 32_000}, "train.hvat_start_steps"),  # = total_env_steps
 ])
 def test_bad_values_name_the_field(override, field):
     with pytest.raises(ValueError, match=field.replace(".", r"\.")):

@@ -109,6 +109,9 @@ def test_hvat_writes_finite_confident_transitions(built):
     assert float(np.asarray(m["hvat/rounds"]).sum()) > 0
 
 
+# Slow-marked in session 19 (~100 s: a second compile of the tiny HVAT step; test_train.py is
+# the default run's longest file); the switch's validation is in test_config.py.
+@pytest.mark.slow
 def test_hvat_start_steps_delays_the_first_round(built):
     # train.hvat_start_steps=40 with 4 envs: no HVAT round before train step 10 (the default
     # plans from step 6 on, every 3 steps once learning and the model has had a round); the
@@ -128,10 +131,6 @@ def test_hvat_start_steps_delays_the_first_round(built):
     s_l, m2 = _chunk(s_l, b_l.train_step, 8)  # steps 8-15: rounds at 12 and 15 only
     np.testing.assert_array_equal(np.flatnonzero(per_step(m2)) + 8, [12, 15])
     assert int(s_l.seeds.hvat.size[0]) == 2 * cfg.train.plan_batch * cfg.planner.horizon
-    with pytest.raises(ValueError, match="train.hvat_start_steps"):
-        cfg.replace(**{"train.hvat_start_steps": cfg.train.total_env_steps}).validate()
-    with pytest.raises(ValueError, match="train.hvat_start_steps"):
-        cfg.replace(**{"train.hvat_start_steps": -1}).validate()
 
 
 # Slow-marked in session 11 (335 s: the iLQR through MJX compiles on CPU; a diagnostic mode,
