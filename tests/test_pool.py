@@ -1,0 +1,130 @@
+"""``experiments/pool.py``: pooling one task over studies on different goal sets.
+
+Oracle: hand-made studies whose runs are step curves (normalised score 0 before a chosen
+env step, 1 from it), with each study's returns on its own raw scale, so the pooled
+first-crossing IQM is known by hand and a run normalised against the wrong study's oracle
+would miss the upper thresholds.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from experiments import pool, report, stats  # noqa: E402
+
+STEPS = (100, 200, 300, 400)
+
+
+def _study(root: Path, name: str, seed: int, oracle: float, random: float,
+           crossings: dict[str, list[int]], env_steps: int = 400) -> Path:
+    """A compare.py-style folder: ``runs/pointer/<m>.csv/json``, ``final_pointer.csv``,
+    ``meta.json``; method ``m``'s seed ``i`` scores 0 before ``crossings[m][i]`` and 1 from it."""
+    d = root / name
+    (d / "runs" / "pointer").mkdir(parents=True)
+    for m, cross in crossings.items():
+        with open(d / "runs" / "pointer" / f"{m}.csv", "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(["env_steps", "seed", "return", "random_return"])
+            for i, c in enumerate(cross):
+                for s in STEPS:
+                    w.writerow([s, i, oracle if s >= c else random, random])
+        (d / "runs" / "pointer" / f"{m}.json").write_text(json.dumps(
+            {"task": "pointer", "method": m, "wall_s": 1.0, "device": "cpu",
+             "config": {"train": {"seed": seed}, "env": {"episode_length": 100}}}))
+    with open(d / "final_pointer.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=["method", "oracle_return", "random_return"])
+        w.writeheader()
+        for m in crossings:
+            w.writerow({"method": m, "oracle_return": oracle, "random_return": random})
+    (d / "meta.json").write_text(json.dumps(
+        {"budget": "cpu-small", "seeds": 4, "env_steps": env_steps, "eval_interval": 100,
+         "tasks": ["pointer"], "methods": list(crossings)}))
+    return d
+
+
+@pytest.fixture
+def two_studies(tmp_path):
+    a = _study(tmp_path, "A", 0, -10.0, -110.0,
+               {"sac": [100, 200, 200, 300], "hvat_sac": [100, 100, 100, 200]})
+    b = _study(tmp_path, "B", 1, -50.0, -250.0,
+               {"sac": [200, 300, 300, 400], "hvat_sac": [100, 100, 200, 200]})
+    return a, b
+
+
+def test_pool_hand_computed_crossings(two_studies, tmp_path):
+    a, b = two_studies
+    out = tmp_path / "pooled"
+    res = pool.pool([a, b], "pointer", ["sac", "hvat_sac"], out, reps=200)
+    assert res["norm"]["sac"].shape == (4, 2, 4)  # [seeds, goal sets, eval points]
+    by = {(r["method"], r["threshold"]): r for r in res["table"]}
+    # sac: 100,200,200,200,300,300,300,400 -> IQM of the middle four = 250, at every
+    # threshold (step curves); against A's oracle B's 1.0 would read 0.6 and miss 0.75 / 0.9.
+    # hvat_sac: 100 x 5, 200 x 3 -> middle four 100,100,100,200 -> 125.
+    for th in (0.25, 0.5, 0.75, 0.9):
+        assert by[("sac", th)]["steps_iqm"] == pytest.approx(250.0)
+        assert by[("hvat_sac", th)]["steps_iqm"] == pytest.approx(125.0)
+        assert by[("sac", th)]["reached"] == 1.0 and by[("sac", th)]["seeds"] == 8
+        assert math.isnan(by[("sac", th)]["raw_return_at_threshold"])
+    # the CI is the goal-set-stratified bootstrap of the [4, 2] crossings
+    x = stats.first_crossing(np.array(STEPS), res["norm"]["sac"], 0.5)
+    assert x.shape == (4, 2)
+    ci = stats.stratified_bootstrap_ci(x, reps=200)
+    assert (by[("sac", 0.5)]["steps_lo"], by[("sac", 0.5)]["steps_hi"]) == ci[1:]
+    assert [r["ratio"] for r in res["target"]] == pytest.approx([0.5] * 4)
+    assert all(r["ratio_ok"] for r in res["target"])
+    for f in ("table5_pointer.csv", "final_pointer.csv", "target_pointer.csv",
+              "fig12_pointer.png", "compare.md", "meta.json"):
+        assert (out / f).exists(), f
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["seeds"] == 8 and [s["seed"] for s in meta["sources"]] == [0, 1]
+    assert (out / meta["sources"][1]["study"]).resolve() == b.resolve()
+
+
+def test_report_reads_a_pooled_study(two_studies, tmp_path):
+    a, b = two_studies
+    out = tmp_path / "pooled"
+    pool.main(["--studies", f"{a},{b}", "--task", "pointer", "--methods", "sac,hvat_sac",
+               "--out", str(out), "--reps", "100"])
+    text = report.build(out, tmp_path / "no_fig14", tmp_path / "docs" / "RESULTS.md",
+                        write=False)
+    assert "Command: `python -m experiments pool --studies" in text
+    assert "Pooled over 2 goal sets (root seeds 0, 1; 4 seeds each)" in text
+    assert "oracle -50.00, random -250.00" in text
+    assert "Device(s): cpu" in text
+    assert "Raw return at each threshold" not in text and "Oracle return" not in text
+    assert "| sac | n/a | 1.000 [1.000, 1.000] |" in text
+    assert "| 0.9 | 125 | 250 | 0.50 |" in text
+
+
+@pytest.mark.parametrize("case, match", [
+    ("same_seed", "share a root seed"),
+    ("seed_count", "has 3 seeds"),
+    ("missing", "no piece pointer/hvat_sac"),
+    ("env_steps", "env_steps 800 differs"),
+    ("one", "at least two studies"),
+])
+def test_pool_rejects_studies_that_do_not_pool(tmp_path, case, match):
+    a = _study(tmp_path, "A", 0, -10.0, -110.0, {"sac": [100] * 4, "hvat_sac": [100] * 4})
+    kw = {"same_seed": dict(seed=0), "seed_count": dict(crossings={
+        "sac": [100] * 3, "hvat_sac": [100] * 3}), "missing": dict(crossings={"sac": [100] * 4}),
+          "env_steps": dict(env_steps=800), "one": {}}[case]
+    args = {"seed": 1, "oracle": -10.0, "random": -110.0,
+            "crossings": {"sac": [100] * 4, "hvat_sac": [100] * 4}, **kw}
+    b = _study(tmp_path, "B", **args)
+    out = tmp_path / "pooled"
+    with pytest.raises(pool.PoolError, match=match):
+        pool.pool([a] if case == "one" else [a, b], "pointer", ["sac", "hvat_sac"], out, reps=10)
+    assert not out.exists()  # nothing written
+    with pytest.raises(SystemExit):  # the CLI turns it into a usage error
+        pool.main(["--studies", str(a) if case == "one" else f"{a},{b}", "--task", "pointer",
+                   "--methods", "sac,hvat_sac", "--out", str(out)])
