@@ -51,7 +51,8 @@ class PoolError(ValueError):
 
 def _study(path: Path, task: str, methods: list[str]) -> dict:
     """One study's pieces of ``task``: ``{"meta", "oracle", "random", "seed", "ep_len",
-    "pieces": {method: (steps [P], returns [seeds, P])}}``."""
+    "pieces": {method: (steps [P], returns [seeds, P], random return)}}``; the random
+    return of the pieces agrees to float rounding, each piece is normalised with its own."""
     if not (path / "meta.json").exists():
         raise PoolError(f"{path}: no meta.json (not a compare.py --out folder?)")
     meta = json.loads((path / "meta.json").read_text())
@@ -70,11 +71,13 @@ def _study(path: Path, task: str, methods: list[str]) -> dict:
         steps, ret, rnd = load_piece(csv_path)
         cfg = json.loads(csv_path.with_suffix(".json").read_text())["config"]
         seed, ep_len = int(cfg["train"]["seed"]), int(cfg["env"]["episode_length"])
-        if out["seed"] is not None and (seed, rnd) != (out["seed"], out["random"]):
+        if out["seed"] is not None and (seed != out["seed"] or abs(rnd - out["random"])
+                                        > 1e-3 * max(1.0, abs(rnd))):
             raise PoolError(f"{path}: pieces of one study disagree on the root seed / random "
-                            f"return ({m}: seed {seed}, random {rnd:.3f})")
+                            f"return ({m}: seed {seed}, random {rnd:.3f}; before: seed "
+                            f"{out['seed']}, random {out['random']:.3f})")
         out.update(seed=seed, random=rnd, ep_len=ep_len)
-        out["pieces"][m] = (steps, ret)
+        out["pieces"][m] = (steps, ret, rnd)
     return out
 
 
@@ -103,16 +106,16 @@ def pool(studies: list[Path], task: str, methods: list[str], out: Path, reps: in
     norm, curves, table, final = {}, {}, [], []
     ep_len = first["ep_len"]
     for m in methods:
-        steps0, ret0 = first["pieces"][m]
+        steps0, ret0, _ = first["pieces"][m]
         per = []
         for s, p in zip(loaded, studies, strict=True):
-            steps, ret = s["pieces"][m]
+            steps, ret, rnd = s["pieces"][m]
             if steps.shape != steps0.shape or np.any(steps != steps0):
                 raise PoolError(f"{p}: {task}/{m} is evaluated at other env steps than in {p0}")
             if ret.shape[0] != ret0.shape[0]:
                 raise PoolError(f"{p}: {task}/{m} has {ret.shape[0]} seeds, {p0} has "
                                 f"{ret0.shape[0]} (the strata must be the same size)")
-            per.append(stats.normalized_score(ret, s["random"], s["oracle"]))
+            per.append(stats.normalized_score(ret, rnd, s["oracle"]))
         n = np.stack(per, axis=1)  # [seeds, goal sets, P]
         norm[m] = n
         curves[m] = (steps0, n, stats.aggregate_curves(n, reps=reps))
