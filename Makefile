@@ -9,17 +9,24 @@ export JAX_COMPILATION_CACHE_DIR ?= $(CURDIR)/.jax_cache
 
 .PHONY: test test-slow train bench bench-quick lint experiments clean
 
+# The package index sometimes resets connections (seen in CI); an install is retried twice.
+define pip_install
+	@for i in 1 2 3; do $(PY) -m pip install -q $(1) && exit 0; \
+	  [ $$i -lt 3 ] && echo "pip install failed (try $$i of 3); retrying in $$((30 * i)) s" >&2 \
+	  && sleep $$((30 * i)); done; echo "error: pip install failed 3 times" >&2; exit 1
+endef
+
 $(STAMP): pyproject.toml
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "error: $(PYTHON) not found (dexjax needs Python >= 3.11; set PYTHON=...)"; exit 1; }
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q --upgrade pip setuptools wheel
-	$(PY) -m pip install -q -e ".[dev]"
+	$(call pip_install,--upgrade pip setuptools wheel)
+	$(call pip_install,-e ".[dev]")
 	@touch $(STAMP)
 
 # `make bench` also installs the optional peers (Brax trainers, Playground's FingerTurnEasy).
 PEERS := $(VENV)/.peers
 $(PEERS): $(STAMP)
-	$(PY) -m pip install -q -e ".[dev,peers]"
+	$(call pip_install,-e ".[dev,peers]")
 	@touch $(PEERS)
 
 test: $(STAMP)
