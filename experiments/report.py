@@ -140,6 +140,8 @@ def build(compare: Path, fig14: Path, out: Path, write: bool = True) -> str:
     sources = meta.get("sources", [])  # a pooled study (experiments/pool.py)
     dirs = [compare / s["study"] for s in sources] or [compare]
     pieces = [json.loads(p.read_text()) for d in dirs for p in sorted(d.glob("runs/*/*.json"))]
+    if sources:  # only the pooled methods' pieces
+        pieces = [p for p in pieces if p.get("method") in meta.get("methods", [])]
     devices = sorted({p.get("device", "?") for p in pieces})
     command = meta.get("command") or ("python -m experiments compare "
                                       + shlex.join(meta.get("argv", [])))
