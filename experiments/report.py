@@ -272,7 +272,11 @@ def main(argv=None) -> str:
     p.add_argument("--fig14", default=str(ROOT / "experiments" / "results" / "fig14"))
     p.add_argument("--out", default=str(ROOT / "docs" / "RESULTS.md"))
     a = p.parse_args(argv)
-    text = build_many([Path(c) for c in a.compare.split(",") if c], Path(a.fig14), Path(a.out))
+    compares = [Path(c) for c in a.compare.split(",") if c]
+    missing = [str(c) for c in compares if not (c / "meta.json").exists()]
+    if missing:
+        p.error(f"not a study folder (no meta.json): {', '.join(missing)}")
+    text = build_many(compares, Path(a.fig14), Path(a.out))
     print(f"wrote {a.out} ({len(text.splitlines())} lines)")
     return text
 

@@ -128,3 +128,11 @@ def test_pool_rejects_studies_that_do_not_pool(tmp_path, case, match):
     with pytest.raises(SystemExit):  # the CLI turns it into a usage error
         pool.main(["--studies", str(a) if case == "one" else f"{a},{b}", "--task", "pointer",
                    "--methods", "sac,hvat_sac", "--out", str(out)])
+
+
+def test_report_refuses_a_folder_that_is_not_a_study(two_studies, tmp_path):
+    a, _ = two_studies
+    with pytest.raises(SystemExit):
+        report.main(["--compare", f"{a},{tmp_path / 'no-such-study'}", "--out",
+                     str(tmp_path / "R.md")])
+    assert not (tmp_path / "R.md").exists()
