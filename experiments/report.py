@@ -63,10 +63,16 @@ def _rel(path: Path, out: Path) -> str:
     return os.path.relpath(path, out.parent)
 
 
-def _table5(rows: list[dict], key: str, digits: int) -> list[str]:
+def _by_method(rows: list[dict]) -> dict[str, dict]:
+    """Table 5 rows as ``{method: {threshold (str of float): row}}``, in file order."""
     by: dict[str, dict] = {}
     for r in rows:
         by.setdefault(r["method"], {})[str(_num(r["threshold"]))] = r
+    return by
+
+
+def _table5(rows: list[dict], key: str, digits: int) -> list[str]:
+    by = _by_method(rows)
     md = ["| method | " + " | ".join(f"score {t}" for t in THRESHOLDS) + " |",
           "|---|" + "---|" * len(THRESHOLDS)]
     for m, rr in by.items():
@@ -96,9 +102,7 @@ def verdict(h: dict | None, b: dict | None) -> str:
 
 def claims(task: str, rows: list[dict]) -> list[str]:
     """Markdown table: HVAT-SAC vs every other method at each threshold (see ``verdict``)."""
-    by: dict[str, dict] = {}
-    for r in rows:
-        by.setdefault(r["method"], {})[str(_num(r["threshold"]))] = r
+    by = _by_method(rows)
     hv = hvat_method(by)  # the same HVAT-SAC method as the target table's
     if hv is None:
         return []
@@ -115,6 +119,101 @@ def claims(task: str, rows: list[dict]) -> list[str]:
     return md + [""]
 
 
+def _ratio_cell(h: dict | None, b: dict | None) -> tuple[str, str, float]:
+    """One overview cell, HVAT variant ``h`` over SAC ``b`` at one threshold: (text, verdict,
+    ratio). The ratio is of the two IQM first-crossing steps; **bold** = faster with the CIs
+    apart, "(slower)" = slower with the CIs apart; "HVAT never" / "SAC never" / "neither"
+    where an IQM is infinite (its ratio is then inf / 0 / nan)."""
+    if h is None or b is None:
+        return "", "", float("nan")
+    v = verdict(h, b)
+    hp, bp = _num(h["steps_iqm"]), _num(b["steps_iqm"])
+    if not math.isfinite(hp) and not math.isfinite(bp):
+        return "neither", v, float("nan")
+    if not math.isfinite(hp):
+        return "HVAT never", v, float("inf")
+    if not math.isfinite(bp):
+        return "**SAC never**" if v == "faster" else "SAC never", v, 0.0
+    ratio = hp / bp
+    text = f"{ratio:.2f}"
+    return (f"**{text}**" if v == "faster" else f"{text} (slower)" if v == "slower"
+            else text), v, ratio
+
+
+def _final_cell(h: dict | None, b: dict | None) -> tuple[str, str]:
+    """Final normalised IQMs "h vs b" and whether their 95 % CIs are apart (higher/lower)."""
+    if h is None or b is None:
+        return "", ""
+    text = f"{_num(h['normalized_iqm']):.3f} vs {_num(b['normalized_iqm']):.3f}"
+    if _num(h["normalized_lo"]) > _num(b["normalized_hi"]):
+        return f"**{text}, higher**", "higher"
+    if _num(b["normalized_lo"]) > _num(h["normalized_hi"]):
+        return f"{text}, lower", "lower"
+    return text, "overlap"
+
+
+def _piece_id(compare: Path, task: str, method: str) -> tuple | None:
+    """Which training a study's piece came from: (run folder, wall time) from its
+    ``runs/<task>/<method>.json`` (a copied piece keeps both); None for a pooled study."""
+    path = compare / "runs" / task / f"{method}.json"
+    if not path.exists():
+        return None
+    d = json.loads(path.read_text())
+    return d.get("run_dir"), d.get("wall_s")
+
+
+def overview(compares: list[Path]) -> list[str]:
+    """The "at a glance" section of a many-study ``RESULTS.md``: one row per (study, task,
+    HVAT-SAC variant) against the study's plain SAC, computed from each study's
+    ``table5_<task>.csv`` and ``final_<task>.csv`` only (no number typed by hand), and counts
+    of how often the issue's target held (ratio <= 0.6 at every threshold, faster with the CIs
+    apart at the two hardest) and of the verdicts at the hardest threshold."""
+    md = ["## At a glance: every HVAT-SAC variant against SAC", "",
+          "Generated from the Table 5 and final-score CSVs of the studies below. Each cell is "
+          "HVAT-SAC's IQM env steps to first reach the score divided by SAC's in the same "
+          "study (< 1: HVAT-SAC faster); **bold** = faster with the 95 % CIs apart, "
+          "\"(slower)\" = slower with the CIs apart, plain = the CIs overlap. Final = "
+          "normalised IQM at the end of the budget, HVAT-SAC vs SAC. The variants' settings "
+          "are in each study's section and notes.", "",
+          "| study | task | HVAT-SAC variant | " + " | ".join(THRESHOLDS)
+          + " | final | target met |", "|---|---|---|" + "---|" * len(THRESHOLDS) + "---|---|"]
+    met = total = repeats = 0
+    hard: dict[str, int] = {}
+    seen: set = set()
+    for i, c in enumerate(compares):
+        meta = json.loads((c / "meta.json").read_text())
+        for task in meta.get("tasks", []):
+            by = _by_method(_read(c / f"table5_{task}.csv"))
+            fin = {r["method"]: r for r in _read(c / f"final_{task}.csv")}
+            if "sac" not in by:
+                continue
+            for m in (m for m in by if m.startswith("hvat_sac")):
+                runs = (_piece_id(c, task, m), _piece_id(c, task, "sac"))
+                if None not in runs and runs in seen:  # pieces copied from an earlier study
+                    repeats += 1
+                    continue
+                seen.add(runs)
+                cells = [_ratio_cell(by[m].get(str(float(t))), by["sac"].get(str(float(t))))
+                         for t in THRESHOLDS]
+                ok = (all(math.isfinite(r) and r <= 0.6 for _, _, r in cells)
+                      and all(v == "faster" for _, v, _ in cells[-2:]))
+                met += ok
+                total += 1
+                hard[cells[-1][1]] = hard.get(cells[-1][1], 0) + 1
+                md.append(f"| {i + 1}. `{c.name}` | {task} | `{m}` | "
+                          + " | ".join(t for t, _, _ in cells)
+                          + f" | {_final_cell(fin.get(m), fin.get('sac'))[0]} | "
+                          + ("**yes**" if ok else "no") + " |")
+    counts = ", ".join(f"{k} in {v}" for k, v in sorted(hard.items()) if k)
+    md += ["", f"The issue's target is met in **{met} of {total}** rows. At score 0.9 "
+           f"HVAT-SAC against SAC is: {counts} (faster / slower = CIs apart; tie = they "
+           "overlap; neither = neither IQM reached it). "
+           f"{repeats} more rows would repeat a pair of runs already listed (pieces a later "
+           "study copied) and are left out; pooled rows still reuse the runs of their "
+           "per-goal-set rows, so the rows are not independent trials.", ""]
+    return md
+
+
 def build_many(compares: list[Path], fig14: Path, out: Path) -> str:
     """One ``RESULTS.md`` for several studies (each a ``compare.py --out`` folder), in order;
     Figs. 13-14 once, after the last."""
@@ -127,6 +226,7 @@ def build_many(compares: list[Path], fig14: Path, out: Path) -> str:
         parts.append(f"# Study {i + 1} of {len(compares)}: `{c.name}`\n" + body)
     md = ("# dexjax results: the comparison of Section 3.3 (Fig. 12, Table 5, Figs. 13-14)\n\n"
           + "".join(f"{i + 1}. `{_rel(c, out)}`\n" for i, c in enumerate(compares)) + "\n"
+          + "\n".join(overview(compares)) + "\n---\n\n"
           + "\n---\n\n".join(parts))
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(md)

@@ -162,6 +162,70 @@ def test_report_verdict_from_ci_rows():
     assert "| sac | faster | tie |" in md
 
 
+def _overview_study(root, name, steps, final, pieces):
+    """A study folder with only what ``report.overview`` reads: meta.json, a Table 5 CSV of
+    ``steps`` ({method: [(iqm, lo, hi)] * 4 thresholds}), a final CSV of ``final``
+    ({method: (iqm, lo, hi)}) and piece JSONs (``pieces``: {method: (run_dir, wall_s)})."""
+    import csv
+    import json
+
+    d = root / name
+    (d / "runs" / "reach").mkdir(parents=True)
+    (d / "meta.json").write_text(json.dumps({"tasks": ["reach"]}))
+    with open(d / "table5_reach.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["task", "method", "threshold", "steps_iqm", "steps_lo", "steps_hi"])
+        for m, cells in steps.items():
+            for t, c in zip(("0.25", "0.5", "0.75", "0.9"), cells):
+                w.writerow(["reach", m, t, *c])
+    with open(d / "final_reach.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["task", "method", "normalized_iqm", "normalized_lo", "normalized_hi"])
+        for m, c in final.items():
+            w.writerow(["reach", m, *c])
+    for m, (run, wall) in pieces.items():
+        (d / "runs" / "reach" / f"{m}.json").write_text(json.dumps(
+            {"run_dir": run, "wall_s": wall}))
+    return d
+
+
+def test_report_overview_ratios_verdicts_and_copied_pieces(tmp_path):
+    """The at-a-glance table: ratios of IQM first-crossing steps (HVAT / SAC), bold where
+    faster with the CIs apart, "(slower)" where slower with them apart, "never" cells, the
+    final-score verdict, the target (<= 0.6 everywhere and faster at the two hardest), and a
+    pair of runs copied into a later study counted once."""
+    from experiments import report
+
+    inf = ("inf", "inf", "inf")
+    sac = [(100, 90, 110), (200, 180, 220), (400, 380, 420), (1000, 900, 1100)]
+    a = _overview_study(tmp_path, "a", {
+        "sac": sac,
+        # 0.5x / 0.5x (CIs overlap SAC's) / 0.5x apart / 0.5x apart -> target met
+        "hvat_sac": [(50, 40, 95), (100, 50, 190), (200, 150, 250), (500, 400, 600)],
+        # slower with CIs apart at 0.25; never reaches 0.9
+        "hvat_sac_x": [(150, 130, 170), (200, 180, 220), (300, 200, 500), inf],
+        "ppo": sac},  # not an HVAT variant: no row
+        {"sac": (0.90, 0.88, 0.92), "hvat_sac": (0.95, 0.93, 0.97),
+         "hvat_sac_x": (0.80, 0.70, 0.85)},
+        {"sac": ("runs/sac", 1.5), "hvat_sac": ("runs/h", 2.5), "hvat_sac_x": ("runs/x", 3.5)})
+    b = _overview_study(tmp_path, "b", {  # hvat_sac copied from a; a new hvat_sac_y
+        "sac": sac, "hvat_sac": sac, "hvat_sac_y": [inf, inf, inf, inf]},
+        {"sac": (0.9, 0.8, 1.0), "hvat_sac": (0.9, 0.8, 1.0), "hvat_sac_y": (0.9, 0.8, 1.0)},
+        {"sac": ("runs/sac", 1.5), "hvat_sac": ("runs/h", 2.5), "hvat_sac_y": ("runs/y", 4.5)})
+    md = "\n".join(report.overview([a, b]))
+    assert ("| 1. `a` | reach | `hvat_sac` | 0.50 | 0.50 | **0.50** | **0.50** | "
+            "**0.950 vs 0.900, higher** | **yes** |") in md
+    assert ("| 1. `a` | reach | `hvat_sac_x` | 1.50 (slower) | 1.00 | 0.75 | HVAT never | "
+            "0.800 vs 0.900, lower | no |") in md
+    assert "| 2. `b` | reach | `hvat_sac_y` | HVAT never | HVAT never | HVAT never | " \
+           "HVAT never | 0.900 vs 0.900 | no |" in md
+    assert "`b` | reach | `hvat_sac` |" not in md  # the copied pair is listed once
+    assert "`ppo`" not in md
+    assert "met in **1 of 3** rows" in md
+    assert "faster in 1, slower in 2" in md  # "HVAT never" against a finite SAC CI: slower
+    assert "1 more rows would repeat" in md
+
+
 def test_compare_variant_configs(tmp_path):
     # The two non-paper HVAT-SAC variants change exactly what they say, relative to hvat_sac.
     from experiments import compare as C
