@@ -154,10 +154,14 @@ def _final_cell(h: dict | None, b: dict | None) -> tuple[str, str]:
 
 def _piece_id(compare: Path, task: str, method: str) -> tuple | None:
     """Which training a study's piece came from: (run folder, wall time) from its
-    ``runs/<task>/<method>.json`` (a copied piece keeps both); None for a pooled study."""
+    ``runs/<task>/<method>.json`` (a copied piece keeps both); for a pooled study the tuple of
+    its sources' ids; None where neither is known."""
     path = compare / "runs" / task / f"{method}.json"
     if not path.exists():
-        return None
+        meta = compare / "meta.json"
+        sources = json.loads(meta.read_text()).get("sources") if meta.exists() else None
+        ids = tuple(_piece_id(compare / s["study"], task, method) for s in sources or [])
+        return ids if ids and None not in ids else None
     d = json.loads(path.read_text())
     return d.get("run_dir"), d.get("wall_s")
 

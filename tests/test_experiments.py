@@ -224,6 +224,20 @@ def test_report_overview_ratios_verdicts_and_copied_pieces(tmp_path):
     assert "met in **1 of 3** rows" in md
     assert "faster in 1, slower in 2" in md  # "HVAT never" against a finite SAC CI: slower
     assert "1 more rows would repeat" in md
+    # Pooled studies (no pieces of their own) are identified by their sources' pieces: a
+    # second pool of the same sources and method is left out, a pool of others is not.
+    import json
+
+    pools = []
+    for name, srcs in (("p1", ["a", "b"]), ("p2", ["a", "b"]), ("p3", ["a"])):
+        p = _overview_study(tmp_path, name, {"sac": sac, "hvat_sac": sac},
+                            {"sac": (0.9, 0.8, 1.0), "hvat_sac": (0.9, 0.8, 1.0)}, {})
+        (p / "meta.json").write_text(json.dumps(
+            {"tasks": ["reach"], "sources": [{"study": f"../{s}"} for s in srcs]}))
+        pools.append(p)
+    md = "\n".join(report.overview(pools))
+    assert "`p1` | reach | `hvat_sac`" in md and "`p3` | reach | `hvat_sac`" in md
+    assert "`p2`" not in md and "1 more rows would repeat" in md
 
 
 def test_compare_variant_configs(tmp_path):
