@@ -199,8 +199,9 @@ def test_confidence_threshold_drops_rows_as_if_not_sampled(small_state):
     np.testing.assert_allclose(b_thr.critic_weight, [1, 1, 1, 1, 1, 0.9, 0, 0.6], rtol=1e-6)
     np.testing.assert_allclose(_critic(thr, b_thr), _critic(small_state, b_ref), rtol=1e-6)
     key = jax.random.PRNGKey(3)
-    _, m_thr = sac.update_step(thr, real, hvat, key)
-    _, m_ref = sac.update_step(small_state, real, kept, key)
+    step = jax.jit(sac.update_step)  # one compile each instead of hundreds of eager ops
+    _, m_thr = step(thr, real, hvat, key)
+    _, m_ref = step(small_state, real, kept, key)
     # The policy sample differs per row position, so compare what does not depend on it.
     np.testing.assert_allclose(m_thr["critic_loss"], m_ref["critic_loss"], rtol=1e-6)
     np.testing.assert_allclose(m_thr["hvat_kept"], 2 / 3, rtol=1e-6)
@@ -224,15 +225,14 @@ def test_hvat_value_mix_reaches_the_update(small_state):
     real = _transitions(jax.random.PRNGKey(1), 5)
     hvat = _transitions(jax.random.PRNGKey(2), 3)
     key = jax.random.PRNGKey(3)
-    m = {w: sac.update_step(small_state.replace(cfg=SACConfig(hidden_sizes=(8, 8),
-                                                              hvat_value_mix=w)),
-                            real, hvat, key)[1] for w in (0.0, 0.5)}
+    step = jax.jit(sac.update_step)
+    m = {w: step(small_state.replace(cfg=SACConfig(hidden_sizes=(8, 8), hvat_value_mix=w)),
+                 real, hvat, key)[1] for w in (0.0, 0.5)}
     assert abs(float(m[0.0]["value_loss"]) - float(m[0.5]["value_loss"])) > 1e-6
     np.testing.assert_allclose(m[0.0]["critic_loss"], m[0.5]["critic_loss"], rtol=1e-6)
     np.testing.assert_allclose(m[0.0]["actor_loss"], m[0.5]["actor_loss"], rtol=1e-6)
-    no_h = {w: sac.update_step(small_state.replace(cfg=SACConfig(hidden_sizes=(8, 8),
-                                                                 hvat_value_mix=w)),
-                               real, None, key)[1]["value_loss"] for w in (0.0, 0.5)}
+    no_h = {w: step(small_state.replace(cfg=SACConfig(hidden_sizes=(8, 8), hvat_value_mix=w)),
+                    real, None, key)[1]["value_loss"] for w in (0.0, 0.5)}
     np.testing.assert_allclose(no_h[0.0], no_h[0.5], rtol=1e-6)
     with pytest.raises(ValueError, match="sac.hvat_value_mix"):
         Config(sac=SACConfig(hvat_value_mix=-0.1)).validate()
