@@ -201,6 +201,10 @@ def overview(compares: list[Path]) -> list[str]:
                          for t in THRESHOLDS]
                 ok = (all(math.isfinite(r) and r <= 0.6 for _, _, r in cells)
                       and all(v == "faster" for _, v, _ in cells[-2:]))
+                if meta.get("budget") == "tiny":  # a smoke test: counts for nothing
+                    md.append(f"| {i + 1}. `{c.name}` (tiny smoke budget) | {task} | `{m}` | "
+                              + " | ".join(t for t, _, _ in cells) + " | | n/a |")
+                    continue
                 met += ok
                 total += 1
                 hard[cells[-1][1]] = hard.get(cells[-1][1], 0) + 1

@@ -238,6 +238,11 @@ def test_report_overview_ratios_verdicts_and_copied_pieces(tmp_path):
     md = "\n".join(report.overview(pools))
     assert "`p1` | reach | `hvat_sac`" in md and "`p3` | reach | `hvat_sac`" in md
     assert "`p2`" not in md and "1 more rows would repeat" in md
+    # A tiny-budget study is listed as a smoke test and counts for nothing.
+    (a / "meta.json").write_text(json.dumps({"tasks": ["reach"], "budget": "tiny"}))
+    md = "\n".join(report.overview([a]))
+    assert "`a` (tiny smoke budget) | reach | `hvat_sac` |" in md and "| n/a |" in md
+    assert "met in **0 of 0** rows" in md
 
 
 def test_compare_variant_configs(tmp_path):
