@@ -140,16 +140,16 @@ def _ratio_cell(h: dict | None, b: dict | None) -> tuple[str, str, float]:
             else text), v, ratio
 
 
-def _final_cell(h: dict | None, b: dict | None) -> tuple[str, str]:
-    """Final normalised IQMs "h vs b" and whether their 95 % CIs are apart (higher/lower)."""
+def _final_cell(h: dict | None, b: dict | None) -> str:
+    """Final normalised IQMs "h vs b", marked where their 95 % CIs are apart."""
     if h is None or b is None:
-        return "", ""
+        return ""
     text = f"{_num(h['normalized_iqm']):.3f} vs {_num(b['normalized_iqm']):.3f}"
     if _num(h["normalized_lo"]) > _num(b["normalized_hi"]):
-        return f"**{text}, higher**", "higher"
+        return f"**{text}, higher**"
     if _num(b["normalized_lo"]) > _num(h["normalized_hi"]):
-        return f"{text}, lower", "lower"
-    return text, "overlap"
+        return f"{text}, lower"
+    return text
 
 
 def _piece_id(compare: Path, task: str, method: str) -> tuple | None:
@@ -201,17 +201,16 @@ def overview(compares: list[Path]) -> list[str]:
                          for t in THRESHOLDS]
                 ok = (all(math.isfinite(r) and r <= 0.6 for _, _, r in cells)
                       and all(v == "faster" for _, v, _ in cells[-2:]))
-                if meta.get("budget") == "tiny":  # a smoke test: counts for nothing
-                    md.append(f"| {i + 1}. `{c.name}` (tiny smoke budget) | {task} | `{m}` | "
-                              + " | ".join(t for t, _, _ in cells) + " | | n/a |")
-                    continue
-                met += ok
-                total += 1
-                hard[cells[-1][1]] = hard.get(cells[-1][1], 0) + 1
-                md.append(f"| {i + 1}. `{c.name}` | {task} | `{m}` | "
-                          + " | ".join(t for t, _, _ in cells)
-                          + f" | {_final_cell(fin.get(m), fin.get('sac'))[0]} | "
-                          + ("**yes**" if ok else "no") + " |")
+                tiny = meta.get("budget") == "tiny"  # a smoke test: counts for nothing
+                if not tiny:
+                    met += ok
+                    total += 1
+                    hard[cells[-1][1]] = hard.get(cells[-1][1], 0) + 1
+                label = f"`{c.name}`" + (" (tiny smoke budget)" if tiny else "")
+                final = "" if tiny else _final_cell(fin.get(m), fin.get("sac"))
+                target = "n/a" if tiny else "**yes**" if ok else "no"
+                md.append(f"| {i + 1}. {label} | {task} | `{m}` | "
+                          + " | ".join(t for t, _, _ in cells) + f" | {final} | {target} |")
     counts = ", ".join(f"{k} in {v}" for k, v in sorted(hard.items()) if k)
     md += ["", f"The issue's target is met in **{met} of {total}** rows. At score 0.9 "
            f"HVAT-SAC against SAC is: {counts} (faster / slower = CIs apart; tie = they "
