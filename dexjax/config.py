@@ -199,6 +199,12 @@ class SACConfig:
     value, policy) and from the denominator, as if not sampled; 0 keeps every row (the paper).
     An extension, not in the paper: as the ensemble's confidence on the plans falls, the
     effective HVAT share of each batch falls with it (see ``make_loss_batch``)."""
+    hvat_imitation: float = 0.0
+    """Weight ``lambda`` of a planner-imitation term in the actor loss on HVAT rows:
+    ``lambda * mean|Q| * conf * ||tanh(mean(s)) - a_hvat||^2`` (TD3+BC's scale-free form,
+    ``mean|Q|`` under stop-gradient); 0 switches it off (the paper). An extension, not in the
+    paper: the planner's actions teach the actor directly instead of only through the critic
+    (see ``losses.actor_loss``)."""
     normalize_observations: bool = True
     """Running mean/std observation normalisation kept in the state."""
 
@@ -465,6 +471,9 @@ class Config:
             raise ValueError(f"sac.tau must be in (0, 1], got {s.tau}")
         _unit_interval("sac.confidence_threshold", s.confidence_threshold)
         _unit_interval("sac.hvat_value_mix", s.hvat_value_mix)
+        if not 0.0 <= s.hvat_imitation < float("inf"):  # NaN fails too
+            raise ValueError(f"sac.hvat_imitation must be finite and >= 0, got "
+                             f"{s.hvat_imitation}")
 
         _validate_baselines(self.ddpg, self.ppo)
 

@@ -304,6 +304,55 @@ def test_actor_and_temperature_loss_hand_computed():
     np.testing.assert_allclose(t_loss, np.mean(-2.0 * (logp - 1.0)), rtol=1e-5)
 
 
+def test_hvat_imitation_term_hand_computed():
+    """``sac.hvat_imitation = lambda`` adds ``lambda * mean|Q| * conf * (tanh(mu) - a_hvat)^2``
+    on HVAT rows only (module's combination rule), with ``mean|Q|`` carrying no gradient;
+    ``lambda = 0`` or no HVAT rows is eq. 28 exactly."""
+    key = jax.random.PRNGKey(4)
+    # rows: real (a_data 0.9, ignored), HVAT conf 0.5 (a_hvat -0.6), HVAT dropped (mask 0).
+    b = _batch([0.0] * 3, [0.0] * 3, action=[0.9, -0.6, 0.4], hvat=[0, 1, 1],
+               mask=[1, 1, 0], weight=[1, 0.5, 0])
+    actor, ctx = _const_actor(-0.3, -0.5), dict(critic_params=_linear_critic(),
+                                                log_alpha=jnp.log(2.0), networks=NETS)
+    a, logp = _ref_sample(key, 3, -0.3, -0.5)
+    base = np.sum((2 * logp - a)[:2]) / 2  # min Q(s, a') = a'; the masked row is out
+    q_scale = np.sum(np.abs(a[:2])) / 2
+    gap2 = (np.tanh(-0.3) + 0.6) ** 2
+    for lam in (0.0, 2.5):
+        loss, aux = losses.actor_loss(actor, b, key, imitation=lam, **ctx)
+        np.testing.assert_allclose(loss, base + lam * q_scale * 0.5 * gap2 / 2, rtol=1e-5)
+        np.testing.assert_allclose(aux["imitation"], gap2 if lam else 0.0, rtol=1e-5)
+    # Gradient w.r.t. the actor's mean bias: the imitation part is lam * q_scale * 0.5 / 2 *
+    # d/dmu (tanh(mu) + 0.6)^2 on top of eq. 28's (q_scale held fixed).
+    g = lambda lam: jax.grad(lambda p: losses.actor_loss(p, b, key, imitation=lam, **ctx)[0])(
+        actor)["params"]["mean"]["bias"]
+    d_gap = 2 * (np.tanh(-0.3) + 0.6) * (1 - np.tanh(-0.3) ** 2)
+    np.testing.assert_allclose(g(2.5) - g(0.0), 2.5 * q_scale * 0.5 / 2 * d_gap, rtol=1e-4)
+    # No HVAT rows: the term is off whatever lambda.
+    plain = b._replace(hvat=None, mask=jnp.ones(3), critic_weight=jnp.ones(3))
+    np.testing.assert_allclose(losses.actor_loss(actor, plain, key, imitation=2.5, **ctx)[0],
+                               losses.actor_loss(actor, plain, key, **ctx)[0], rtol=1e-6)
+    with pytest.raises(ValueError, match="sac.hvat_imitation"):
+        Config(sac=SACConfig(hvat_imitation=float("nan"))).validate()
+    with pytest.raises(ValueError, match="sac.hvat_imitation"):
+        Config(sac=SACConfig(hvat_imitation=-1.0)).validate()
+
+
+def test_hvat_imitation_reaches_the_update(small_state):
+    """``update_step`` passes ``sac.hvat_imitation`` to the actor loss: it changes the actor
+    loss and its ``imitation_gap`` metric, and nothing in the critic or value losses."""
+    real = _transitions(jax.random.PRNGKey(1), 5)
+    hvat = _transitions(jax.random.PRNGKey(2), 3)
+    key = jax.random.PRNGKey(3)
+    step = jax.jit(sac.update_step)
+    m = {lam: step(small_state.replace(cfg=SACConfig(hidden_sizes=(8, 8), hvat_imitation=lam)),
+                   real, hvat, key)[1] for lam in (0.0, 1.0)}
+    assert float(m[1.0]["actor_loss"]) > float(m[0.0]["actor_loss"])
+    assert float(m[1.0]["imitation_gap"]) > 0.0 and float(m[0.0]["imitation_gap"]) == 0.0
+    for k in ("critic_loss", "value_loss"):
+        np.testing.assert_allclose(m[1.0][k], m[0.0][k], rtol=1e-6)
+
+
 def test_targets_carry_no_gradient():
     key = jax.random.PRNGKey(5)
     b = _batch([1.0, -1.0], [0.0, 1.0], action=[0.3, -0.2], hvat=[0.0, 1.0])

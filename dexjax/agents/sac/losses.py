@@ -124,20 +124,36 @@ def value_loss(value_params, batch: LossBatch, key, *, actor_params, critic_para
 
 
 def actor_loss(actor_params, batch: LossBatch, key, *, critic_params, log_alpha,
-               networks: Networks):
+               networks: Networks, imitation: float = 0.0):
     """Actor loss, eq. 28 with temperature: ``alpha log pi(a|s) - min Q(s, a)``, ``a`` from the
     reparameterised eq. 27, over the states of real and HVAT rows.
 
+    ``imitation = lambda > 0`` (``sac.hvat_imitation``; an extension, not in the paper) adds on
+    each HVAT row ``lambda * sg(mean|Q|) * w_i * ||tanh(mean(s)) - a_hvat||^2`` with ``w_i``
+    the row's ``critic_weight`` (confidence times mask), combined by the module's rule: the
+    actor is pulled towards the planner's action where the model is trusted. ``mean|Q|``
+    (over the masked rows, stop-gradient) makes ``lambda`` free of the reward scale, as in
+    TD3+BC (Fujimoto & Gu 2021). No HVAT rows, or ``lambda = 0``: eq. 28 exactly.
+
     Returns aux ``log_pi`` and ``q_pi = min Q(s, a)`` ``[B]`` (stop-gradient) for the
-    temperature and value losses.
+    temperature and value losses, and ``imitation``, the mean squared action gap on the
+    HVAT rows (0 without them).
     """
     alpha = sg(jnp.exp(log_alpha))
     mean, log_std = networks.actor(actor_params, batch.obs)
     a, log_pi = sample_tanh_gaussian(mean, log_std, key)
     q = jnp.min(networks.critic(critic_params, batch.obs, a), axis=-1)
     loss = _weighted_mean(batch.mask, alpha * log_pi - q, batch.mask)
+    gap = jnp.zeros(())
+    if imitation > 0.0 and batch.hvat is not None:
+        d2 = jnp.sum((jnp.tanh(mean) - batch.action) ** 2, axis=-1)  # [B]
+        q_scale = sg(_weighted_mean(batch.mask, jnp.abs(q), batch.mask))
+        w_hvat = batch.hvat * batch.critic_weight  # 0 on real rows
+        loss = loss + imitation * q_scale * _weighted_mean(w_hvat, d2, batch.mask)
+        kept = batch.hvat * batch.mask
+        gap = sg(jnp.sum(kept * d2) / jnp.maximum(jnp.sum(kept), 1.0))
     entropy = -_weighted_mean(batch.mask, log_pi, batch.mask)
-    return loss, {"entropy": entropy, "log_pi": sg(log_pi), "q_pi": sg(q)}
+    return loss, {"entropy": entropy, "log_pi": sg(log_pi), "q_pi": sg(q), "imitation": gap}
 
 
 def temperature_loss(log_alpha, batch: LossBatch, key, *, log_pi, target_entropy: float):

@@ -199,7 +199,7 @@ def update_step(state: SACState, real: Transition, hvat: Transition | None, key:
         networks=nets, reward_scale=cfg.reward_scale, discount=cfg.discount)
     (l_a, aux_a), g_a = grad(losses.actor_loss)(
         state.actor_params, batch, key, critic_params=state.critic_params,
-        log_alpha=state.log_alpha, networks=nets)
+        log_alpha=state.log_alpha, networks=nets, imitation=cfg.hvat_imitation)
     # One policy sample for the policy loss and the value target (SAC-v1 reference code);
     # Q(s, a') and Q(s, a_data) come from the two losses above (all at the pre-step params).
     targets = losses.PolicyTargets(q_pi=aux_a["q_pi"], log_pi=aux_a["log_pi"],
@@ -234,7 +234,7 @@ def update_step(state: SACState, real: Transition, hvat: Transition | None, key:
     metrics = {"critic_loss": l_c, "value_loss": l_v, "actor_loss": l_a,
                "temperature_loss": l_t, "alpha": jnp.exp(state.log_alpha),
                "entropy": aux_a["entropy"], "q1": aux_c["q1"], "q_target": aux_c["q_target"],
-               "v": aux_v["v"], "hvat_valid": jnp.asarray(hvat_valid, jnp.float32).mean(),
+               "v": aux_v["v"], "imitation_gap": aux_a["imitation"], "hvat_valid": jnp.asarray(hvat_valid, jnp.float32).mean(),
                "hvat_kept": _hvat_kept(batch)}
     return new_state, metrics
 
