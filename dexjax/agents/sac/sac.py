@@ -234,7 +234,8 @@ def update_step(state: SACState, real: Transition, hvat: Transition | None, key:
     metrics = {"critic_loss": l_c, "value_loss": l_v, "actor_loss": l_a,
                "temperature_loss": l_t, "alpha": jnp.exp(state.log_alpha),
                "entropy": aux_a["entropy"], "q1": aux_c["q1"], "q_target": aux_c["q_target"],
-               "v": aux_v["v"], "imitation_gap": aux_a["imitation"], "hvat_valid": jnp.asarray(hvat_valid, jnp.float32).mean(),
+               "v": aux_v["v"], "imitation_gap": aux_a["imitation"],
+               "hvat_valid": jnp.asarray(hvat_valid, jnp.float32).mean(),
                "hvat_kept": _hvat_kept(batch)}
     return new_state, metrics
 
