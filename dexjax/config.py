@@ -205,6 +205,10 @@ class SACConfig:
     ``mean|Q|`` under stop-gradient); 0 switches it off (the paper). An extension, not in the
     paper: the planner's actions teach the actor directly instead of only through the critic
     (see ``losses.actor_loss``)."""
+    hvat_imitation_q_filter: bool = False
+    """With ``hvat_imitation > 0``: imitate an HVAT row only where the critic rates the
+    planner's action above the policy's sample (the Q-filter of Nair et al. 2018), so the pull
+    fades as the policy overtakes the plans. Not in the paper."""
     normalize_observations: bool = True
     """Running mean/std observation normalisation kept in the state."""
 
@@ -474,6 +478,9 @@ class Config:
         if not 0.0 <= s.hvat_imitation < float("inf"):  # NaN fails too
             raise ValueError(f"sac.hvat_imitation must be finite and >= 0, got "
                              f"{s.hvat_imitation}")
+        if s.hvat_imitation_q_filter and s.hvat_imitation == 0.0:
+            raise ValueError("sac.hvat_imitation_q_filter filters the imitation term: set "
+                             "sac.hvat_imitation > 0 too")
 
         _validate_baselines(self.ddpg, self.ppo)
 

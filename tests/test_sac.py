@@ -328,6 +328,11 @@ def test_hvat_imitation_term_hand_computed():
         actor)["params"]["mean"]["bias"]
     d_gap = 2 * (np.tanh(-0.3) + 0.6) * (1 - np.tanh(-0.3) ** 2)
     np.testing.assert_allclose(g(2.5) - g(0.0), 2.5 * q_scale * 0.5 / 2 * d_gap, rtol=1e-4)
+    # Q-filter: the HVAT row is imitated only where Q(s, a_hvat) > min Q(s, a') (= a').
+    for q_hvat, on in ((5.0, 1.0), (-5.0, 0.0)):
+        loss, _ = losses.actor_loss(actor, b, key, imitation=2.5,
+                                    q_data=jnp.array([9.0, q_hvat, 9.0]), **ctx)
+        np.testing.assert_allclose(loss, base + on * 2.5 * q_scale * 0.5 * gap2 / 2, rtol=1e-5)
     # No HVAT rows: the term is off whatever lambda.
     plain = b._replace(hvat=None, mask=jnp.ones(3), critic_weight=jnp.ones(3))
     np.testing.assert_allclose(losses.actor_loss(actor, plain, key, imitation=2.5, **ctx)[0],
@@ -336,6 +341,8 @@ def test_hvat_imitation_term_hand_computed():
         Config(sac=SACConfig(hvat_imitation=float("nan"))).validate()
     with pytest.raises(ValueError, match="sac.hvat_imitation"):
         Config(sac=SACConfig(hvat_imitation=-1.0)).validate()
+    with pytest.raises(ValueError, match="sac.hvat_imitation_q_filter"):
+        Config(sac=SACConfig(hvat_imitation_q_filter=True)).validate()
 
 
 def test_hvat_imitation_reaches_the_update(small_state):
@@ -351,6 +358,12 @@ def test_hvat_imitation_reaches_the_update(small_state):
     assert float(m[1.0]["imitation_gap"]) > 0.0 and float(m[0.0]["imitation_gap"]) == 0.0
     for k in ("critic_loss", "value_loss"):
         np.testing.assert_allclose(m[1.0][k], m[0.0][k], rtol=1e-6)
+    # The Q-filter reaches the loss: it can only drop imitated rows, never add any.
+    qf = small_state.replace(cfg=SACConfig(hidden_sizes=(8, 8), hvat_imitation=1.0,
+                                           hvat_imitation_q_filter=True))
+    m_qf = step(qf, real, hvat, key)[1]
+    assert float(m[0.0]["actor_loss"]) <= float(m_qf["actor_loss"]) <= float(
+        m[1.0]["actor_loss"]) + 1e-6
 
 
 def test_targets_carry_no_gradient():

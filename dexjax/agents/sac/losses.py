@@ -124,7 +124,7 @@ def value_loss(value_params, batch: LossBatch, key, *, actor_params, critic_para
 
 
 def actor_loss(actor_params, batch: LossBatch, key, *, critic_params, log_alpha,
-               networks: Networks, imitation: float = 0.0):
+               networks: Networks, imitation: float = 0.0, q_data: jax.Array | None = None):
     """Actor loss, eq. 28 with temperature: ``alpha log pi(a|s) - min Q(s, a)``, ``a`` from the
     reparameterised eq. 27, over the states of real and HVAT rows.
 
@@ -134,6 +134,10 @@ def actor_loss(actor_params, batch: LossBatch, key, *, critic_params, log_alpha,
     actor is pulled towards the planner's action where the model is trusted. ``mean|Q|``
     (over the masked rows, stop-gradient) makes ``lambda`` free of the reward scale, as in
     TD3+BC (Fujimoto & Gu 2021). No HVAT rows, or ``lambda = 0``: eq. 28 exactly.
+    ``q_data = min Q(s, a_hvat) [B]`` (the critic loss's aux; ``sac.hvat_imitation_q_filter``)
+    turns on the Q-filter of Nair et al. (2018): a row is imitated only where the critic rates
+    the planner's action above the policy's sample, ``q_data > min Q(s, a')``, so the pull
+    fades where the policy has overtaken the plans.
 
     Returns aux ``log_pi`` and ``q_pi = min Q(s, a)`` ``[B]`` (stop-gradient) for the
     temperature and value losses, and ``imitation``, the mean squared action gap on the
@@ -149,6 +153,8 @@ def actor_loss(actor_params, batch: LossBatch, key, *, critic_params, log_alpha,
         d2 = jnp.sum((jnp.tanh(mean) - batch.action) ** 2, axis=-1)  # [B]
         q_scale = sg(_weighted_mean(batch.mask, jnp.abs(q), batch.mask))
         w_hvat = batch.hvat * batch.critic_weight  # 0 on real rows
+        if q_data is not None:
+            w_hvat = w_hvat * (sg(q_data) > sg(q))
         loss = loss + imitation * q_scale * _weighted_mean(w_hvat, d2, batch.mask)
         kept = batch.hvat * batch.mask
         gap = sg(jnp.sum(kept * d2) / jnp.maximum(jnp.sum(kept), 1.0))

@@ -199,7 +199,8 @@ def update_step(state: SACState, real: Transition, hvat: Transition | None, key:
         networks=nets, reward_scale=cfg.reward_scale, discount=cfg.discount)
     (l_a, aux_a), g_a = grad(losses.actor_loss)(
         state.actor_params, batch, key, critic_params=state.critic_params,
-        log_alpha=state.log_alpha, networks=nets, imitation=cfg.hvat_imitation)
+        log_alpha=state.log_alpha, networks=nets, imitation=cfg.hvat_imitation,
+        q_data=aux_c["q_data"] if cfg.hvat_imitation_q_filter else None)
     # One policy sample for the policy loss and the value target (SAC-v1 reference code);
     # Q(s, a') and Q(s, a_data) come from the two losses above (all at the pre-step params).
     targets = losses.PolicyTargets(q_pi=aux_a["q_pi"], log_pi=aux_a["log_pi"],
