@@ -218,21 +218,28 @@ def test_confidence_threshold_drops_rows_as_if_not_sampled(small_state):
         Config(sac=SACConfig(confidence_threshold=1.5)).validate()
 
 
+_STEP = jax.jit(sac.update_step)
+
+
+def _step_metrics(state, with_hvat=True, **sac_fields):
+    """Metrics of one jitted ``update_step`` from ``state`` under ``SACConfig(hidden_sizes=(8,
+    8), **sac_fields)`` on fixed real [5] (+ HVAT [3]) rows and key."""
+    real = _transitions(jax.random.PRNGKey(1), 5)
+    hvat = _transitions(jax.random.PRNGKey(2), 3) if with_hvat else None
+    cfg = SACConfig(hidden_sizes=(8, 8), **sac_fields)
+    return _STEP(state.replace(cfg=cfg), real, hvat, jax.random.PRNGKey(3))[1]
+
+
 def test_hvat_value_mix_reaches_the_update(small_state):
     """``sac.hvat_value_mix`` is the value target's weight on ``Q(s, a_hvat)`` in
     ``update_step`` (the formula itself: ``test_value_loss_hand_computed_real_and_hvat``):
     changing it changes only the value loss, and without HVAT rows it changes nothing."""
-    real = _transitions(jax.random.PRNGKey(1), 5)
-    hvat = _transitions(jax.random.PRNGKey(2), 3)
-    key = jax.random.PRNGKey(3)
-    step = jax.jit(sac.update_step)
-    m = {w: step(small_state.replace(cfg=SACConfig(hidden_sizes=(8, 8), hvat_value_mix=w)),
-                 real, hvat, key)[1] for w in (0.0, 0.5)}
+    m = {w: _step_metrics(small_state, hvat_value_mix=w) for w in (0.0, 0.5)}
     assert abs(float(m[0.0]["value_loss"]) - float(m[0.5]["value_loss"])) > 1e-6
     np.testing.assert_allclose(m[0.0]["critic_loss"], m[0.5]["critic_loss"], rtol=1e-6)
     np.testing.assert_allclose(m[0.0]["actor_loss"], m[0.5]["actor_loss"], rtol=1e-6)
-    no_h = {w: step(small_state.replace(cfg=SACConfig(hidden_sizes=(8, 8), hvat_value_mix=w)),
-                    real, None, key)[1]["value_loss"] for w in (0.0, 0.5)}
+    no_h = {w: _step_metrics(small_state, with_hvat=False, hvat_value_mix=w)["value_loss"]
+            for w in (0.0, 0.5)}
     np.testing.assert_allclose(no_h[0.0], no_h[0.5], rtol=1e-6)
     with pytest.raises(ValueError, match="sac.hvat_value_mix"):
         Config(sac=SACConfig(hvat_value_mix=-0.1)).validate()
@@ -348,20 +355,13 @@ def test_hvat_imitation_term_hand_computed():
 def test_hvat_imitation_reaches_the_update(small_state):
     """``update_step`` passes ``sac.hvat_imitation`` to the actor loss: it changes the actor
     loss and its ``imitation_gap`` metric, and nothing in the critic or value losses."""
-    real = _transitions(jax.random.PRNGKey(1), 5)
-    hvat = _transitions(jax.random.PRNGKey(2), 3)
-    key = jax.random.PRNGKey(3)
-    step = jax.jit(sac.update_step)
-    m = {lam: step(small_state.replace(cfg=SACConfig(hidden_sizes=(8, 8), hvat_imitation=lam)),
-                   real, hvat, key)[1] for lam in (0.0, 1.0)}
+    m = {lam: _step_metrics(small_state, hvat_imitation=lam) for lam in (0.0, 1.0)}
     assert float(m[1.0]["actor_loss"]) > float(m[0.0]["actor_loss"])
     assert float(m[1.0]["imitation_gap"]) > 0.0 and float(m[0.0]["imitation_gap"]) == 0.0
     for k in ("critic_loss", "value_loss"):
         np.testing.assert_allclose(m[1.0][k], m[0.0][k], rtol=1e-6)
     # The Q-filter reaches the loss: it can only drop imitated rows, never add any.
-    qf = small_state.replace(cfg=SACConfig(hidden_sizes=(8, 8), hvat_imitation=1.0,
-                                           hvat_imitation_q_filter=True))
-    m_qf = step(qf, real, hvat, key)[1]
+    m_qf = _step_metrics(small_state, hvat_imitation=1.0, hvat_imitation_q_filter=True)
     assert float(m[0.0]["actor_loss"]) <= float(m_qf["actor_loss"]) <= float(
         m[1.0]["actor_loss"]) + 1e-6
 
