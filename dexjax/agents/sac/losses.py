@@ -157,7 +157,7 @@ def actor_loss(actor_params, batch: LossBatch, key, *, critic_params, log_alpha,
             w_hvat = w_hvat * (sg(q_data) > sg(q))
         loss = loss + imitation * q_scale * _weighted_mean(w_hvat, d2, batch.mask)
         kept = batch.hvat * batch.mask
-        gap = sg(jnp.sum(kept * d2) / jnp.maximum(jnp.sum(kept), 1.0))
+        gap = sg(_weighted_mean(kept, d2, kept))
     entropy = -_weighted_mean(batch.mask, log_pi, batch.mask)
     return loss, {"entropy": entropy, "log_pi": sg(log_pi), "q_pi": sg(q), "imitation": gap}
 
