@@ -30,7 +30,7 @@ $(PEERS): $(STAMP)
 	@touch $(PEERS)
 
 test: $(STAMP)
-	$(PY) -m pytest -q -x -n 2 --dist loadfile --timeout=900 --durations=15 $(PYTEST_ARGS)
+	$(PY) -m pytest -q -x -n 2 --dist loadfile --no-loadscope-reorder --timeout=900 --durations=15 $(PYTEST_ARGS)
 
 test-slow: $(STAMP)
 	$(PY) -m pytest -q -m slow --timeout=3600 $(PYTEST_ARGS)

@@ -209,6 +209,13 @@ class SACConfig:
     """With ``hvat_imitation > 0``: imitate an HVAT row only where the critic rates the
     planner's action above the policy's sample (the Q-filter of Nair et al. 2018), so the pull
     fades as the policy overtakes the plans. Not in the paper."""
+    hvat_imitation_decay_steps: int = 0
+    """With ``hvat_imitation > 0``: the imitation weight falls linearly from ``lambda`` to 0
+    over this many SAC gradient steps (``optax.linear_schedule`` on the SAC step) and stays 0
+    after, so the plans shape the early policy and then let go; 0 keeps ``lambda`` constant.
+    One train step makes ``train.sac_updates_per_step`` gradient steps after the warm-up
+    (cpu-small: 4 per 16 env steps, so 1 000 steps end at warm-up + 4 000 env steps). Not in
+    the paper."""
     normalize_observations: bool = True
     """Running mean/std observation normalisation kept in the state."""
 
@@ -480,6 +487,13 @@ class Config:
                              f"{s.hvat_imitation}")
         if s.hvat_imitation_q_filter and s.hvat_imitation == 0.0:
             raise ValueError("sac.hvat_imitation_q_filter filters the imitation term: set "
+                             "sac.hvat_imitation > 0 too")
+        if not isinstance(s.hvat_imitation_decay_steps, int) or isinstance(
+                s.hvat_imitation_decay_steps, bool) or s.hvat_imitation_decay_steps < 0:
+            raise ValueError("sac.hvat_imitation_decay_steps must be an int >= 0 (0: constant "
+                             f"weight), got {s.hvat_imitation_decay_steps!r}")
+        if s.hvat_imitation_decay_steps and s.hvat_imitation == 0.0:
+            raise ValueError("sac.hvat_imitation_decay_steps decays the imitation weight: set "
                              "sac.hvat_imitation > 0 too")
 
         _validate_baselines(self.ddpg, self.ppo)

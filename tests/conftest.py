@@ -29,9 +29,12 @@ jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 # The two xdist workers take whole files (`--dist loadfile`) in collection order, so the
 # longest files go first (longest-processing-time-first): alphabetically test_train.py, the
-# longest (~370 s of ~1250 s on 2 cores, session 12), came last and ran alone at the end.
-_LONGEST_FIRST = ("test_train.py", "test_envs.py", "test_planner.py", "test_dynamics.py",
-                  "test_sac.py", "test_ppo.py")
+# longest, came last and ran alone at the end. xdist re-sorts files by their number of tests
+# unless told `--no-loadscope-reorder` (the Makefile passes it): without it this order was
+# ignored and test_train.py still ran last (session 24: 771 s; per-file sums that run, 2-core
+# CPU: train 369 s, envs 247, planner 222, sac 168, dynamics 123, ppo 61, ddpg 35, bench 34).
+_LONGEST_FIRST = ("test_train.py", "test_envs.py", "test_planner.py", "test_sac.py",
+                  "test_dynamics.py", "test_ppo.py", "test_ddpg.py", "test_bench.py")
 
 
 def pytest_collection_modifyitems(session, config, items):

@@ -350,6 +350,11 @@ def test_hvat_imitation_term_hand_computed():
         Config(sac=SACConfig(hvat_imitation=-1.0)).validate()
     with pytest.raises(ValueError, match="sac.hvat_imitation_q_filter"):
         Config(sac=SACConfig(hvat_imitation_q_filter=True)).validate()
+    for bad in (-1, 2.5, True):
+        with pytest.raises(ValueError, match="sac.hvat_imitation_decay_steps"):
+            Config(sac=SACConfig(hvat_imitation=1.0, hvat_imitation_decay_steps=bad)).validate()
+    with pytest.raises(ValueError, match="sac.hvat_imitation_decay_steps.*hvat_imitation > 0"):
+        Config(sac=SACConfig(hvat_imitation_decay_steps=10)).validate()
 
 
 def test_hvat_imitation_reaches_the_update(small_state):
@@ -364,6 +369,34 @@ def test_hvat_imitation_reaches_the_update(small_state):
     m_qf = _step_metrics(small_state, hvat_imitation=1.0, hvat_imitation_q_filter=True)
     assert float(m[0.0]["actor_loss"]) <= float(m_qf["actor_loss"]) <= float(
         m[1.0]["actor_loss"]) + 1e-6
+
+
+def test_hvat_imitation_decays_linearly_with_the_sac_step(small_state):
+    """``sac.hvat_imitation_decay_steps = D``: the weight is ``lambda (1 - step / D)`` and 0
+    from step D on. The term is linear in the weight, so the actor loss at step D/2 is the
+    mean of the constant-``lambda`` and imitation-free losses, and at D and after it is the
+    imitation-free loss; nothing else moves."""
+    d = 8
+    const = {lam: _step_metrics(small_state, hvat_imitation=lam) for lam in (0.0, 1.0)}
+
+    def at(step):
+        return _step_metrics(small_state.replace(step=jnp.asarray(step, small_state.step.dtype)),
+                             hvat_imitation=1.0, hvat_imitation_decay_steps=d)
+
+    np.testing.assert_allclose(at(0)["actor_loss"], const[1.0]["actor_loss"], rtol=1e-6)
+    np.testing.assert_allclose(
+        at(d // 2)["actor_loss"],
+        0.5 * (const[1.0]["actor_loss"] + const[0.0]["actor_loss"]), rtol=1e-5)
+    for step in (d, 3 * d):
+        m = at(step)
+        np.testing.assert_allclose(m["actor_loss"], const[0.0]["actor_loss"], rtol=1e-6)
+        # the gap is still measured (a diagnostic) though nothing is imitated
+        np.testing.assert_allclose(m["imitation_gap"], const[1.0]["imitation_gap"], rtol=1e-6)
+        for k in ("critic_loss", "value_loss"):
+            np.testing.assert_allclose(m[k], const[0.0][k], rtol=1e-6)
+    assert sac.imitation_weight(SACConfig(hvat_imitation=2.0), 5) == 2.0  # no decay: static
+    np.testing.assert_allclose(sac.imitation_weight(
+        SACConfig(hvat_imitation=2.0, hvat_imitation_decay_steps=10), 5), 1.0)
 
 
 def test_targets_carry_no_gradient():

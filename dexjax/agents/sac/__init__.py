@@ -6,6 +6,7 @@ from dexjax.agents.sac.sac import (
                                         PolicyParams,
                                         SACState,
                                         act,
+                                        imitation_weight,
                                         init,
                                         make_loss_batch,
                                         make_optimizers,
@@ -17,6 +18,6 @@ from dexjax.agents.sac.sac import (
 )
 
 __all__ = ["init", "update", "update_step", "act", "policy_apply", "policy_params",
-           "update_normalizer", "SACState", "PolicyParams", "losses", "make_networks",
-           "make_optimizers", "make_loss_batch", "sample_tanh_gaussian",
+           "update_normalizer", "imitation_weight", "SACState", "PolicyParams", "losses",
+           "make_networks", "make_optimizers", "make_loss_batch", "sample_tanh_gaussian",
            "tanh_gaussian_log_prob"]

@@ -184,6 +184,15 @@ def _hvat_kept(batch: losses.LossBatch) -> jax.Array:
     return jnp.sum(batch.hvat * (batch.mask > 0)) / jnp.maximum(jnp.sum(batch.hvat), 1.0)
 
 
+def imitation_weight(cfg: SACConfig, step) -> float | jax.Array:
+    """The planner-imitation weight at SAC gradient step ``step`` (scalar): ``sac.hvat_imitation``,
+    decayed linearly to 0 over ``sac.hvat_imitation_decay_steps`` when that is positive (a
+    Python float, and the actor loss's static switch, when the weight is constant)."""
+    if cfg.hvat_imitation == 0.0 or cfg.hvat_imitation_decay_steps == 0:
+        return cfg.hvat_imitation
+    return optax.linear_schedule(cfg.hvat_imitation, 0.0, cfg.hvat_imitation_decay_steps)(step)
+
+
 def update_step(state: SACState, real: Transition, hvat: Transition | None, key: jax.Array,
                 hvat_valid=1.0) -> tuple[SACState, dict]:
     """One gradient step on real ``[B_r]`` (+ HVAT ``[B_h]``) rows; used by ``update``'s scan
@@ -199,7 +208,7 @@ def update_step(state: SACState, real: Transition, hvat: Transition | None, key:
         networks=nets, reward_scale=cfg.reward_scale, discount=cfg.discount)
     (l_a, aux_a), g_a = grad(losses.actor_loss)(
         state.actor_params, batch, key, critic_params=state.critic_params,
-        log_alpha=state.log_alpha, networks=nets, imitation=cfg.hvat_imitation,
+        log_alpha=state.log_alpha, networks=nets, imitation=imitation_weight(cfg, state.step),
         q_data=aux_c["q_data"] if cfg.hvat_imitation_q_filter else None)
     # One policy sample for the policy loss and the value target (SAC-v1 reference code);
     # Q(s, a') and Q(s, a_data) come from the two losses above (all at the pre-step params).
