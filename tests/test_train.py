@@ -354,6 +354,31 @@ def test_switch_smoke(tmp_path, hvat, chi, seeds):
         assert videos[0].stat().st_size > 0
 
 
+def test_random_reference_reuses_the_policy_evaluation(built):
+    """``evaluate_random(agent_states)`` runs evaluate's compiled episode program (no new
+    trace) and gives the random-only program's returns; it is not the policy's evaluation."""
+    cfg, b, init, _ = built
+    agent = init(jax.random.PRNGKey(0)).seeds.agent
+    policy_metrics, _ = b.evaluate(agent)  # compiles the one episode program
+    traces = []
+
+    def listener(event, duration, **kw):
+        if event == "/jax/core/compile/jaxpr_trace_duration":
+            traces.append(kw.get("fun_name"))
+
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        rnd = jax.device_get(b.evaluate_random(agent))
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
+    # (taking seed 0's row is a tiny eager op that may trace; the episodes must not)
+    assert not {"episodes", "random_only"} & set(traces), traces
+    ref = jax.device_get(b.evaluate_random())  # random-only program (what the oracle uses)
+    assert rnd["return"].shape == ref["return"].shape == (cfg.train.eval_episodes,)
+    np.testing.assert_allclose(rnd["return"], ref["return"], rtol=1e-5, atol=1e-5)
+    assert not np.allclose(rnd["return"], np.asarray(policy_metrics["return"])[0])
+
+
 def test_resume_equals_uninterrupted_and_corrupt_fallback(tmp_path):
     # 2 chunks uninterrupted vs 1 chunk, stop, resume for the second: bit-identical on CPU.
     full = tiny(**{"train.run_dir": str(tmp_path), "train.run_name": "full"})

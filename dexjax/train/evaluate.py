@@ -56,28 +56,48 @@ def make_evaluator(env, agent, num_episodes: int, length: int, seed: int):
 
     ``evaluate(agent_states[S]) -> (metrics[S, E], qpos[S, T, nq])``: deterministic-policy
     episodes, and the joint positions of each seed's first episode (what a video renders, so
-    the video costs no second compile of the episode). ``evaluate_random() -> metrics[E]``:
-    uniform-random actions, the reference of the normalised score.
+    the video costs no second compile of the episode). ``evaluate_random(agent_states=None)
+    -> metrics[E]``: uniform-random actions, the reference of the normalised score. Given the
+    run's ``agent_states[S]`` it runs evaluate's own compiled program with a traced switch that
+    replaces every action by the uniform sample (the policy's actions are computed and
+    dropped; every seed sees the same episodes, seed 0's are returned), so a run compiles the
+    evaluation episode once, not twice (on CPU a compile costs far more than the S-fold run).
+    Without agent states (``agent`` may then be None, e.g. the oracle) it compiles a
+    random-only program; both give the same returns up to float rounding.
     """
     keys = eval_keys(seed, num_episodes)
     act_keys = jax.random.split(jax.random.fold_in(keys[0], 1), num_episodes)
-    policy_ep = make_episode(env, length,
-                             lambda st, obs, k: agent.act(st, obs, k, True),
-                             record=lambda st: st.data.qpos)
-    random_ep = make_episode(env, length,
-                             lambda _, obs, k: jax.random.uniform(
-                                 k, (env.action_size,), minval=-1.0, maxval=1.0))
+
+    def uniform(k):
+        return jax.random.uniform(k, (env.action_size,), minval=-1.0, maxval=1.0)
+
+    def policy_or_uniform(policy, obs, k):
+        st, random = policy
+        return jnp.where(random, uniform(k), agent.act(st, obs, k, True))
+
+    policy_ep = make_episode(env, length, policy_or_uniform, record=lambda st: st.data.qpos)
+    random_ep = make_episode(env, length, lambda _, obs, k: uniform(k))
 
     @jax.jit
-    def evaluate(agent_states):
+    def episodes(agent_states, random):
         def per_seed(st):
-            metrics, qpos = jax.vmap(policy_ep, in_axes=(None, 0, 0))(st, keys, act_keys)
+            metrics, qpos = jax.vmap(policy_ep, in_axes=(None, 0, 0))((st, random), keys,
+                                                                       act_keys)
             return metrics, qpos[0]
         return jax.vmap(per_seed)(agent_states)
 
     @jax.jit
-    def evaluate_random():
+    def random_only():
         return jax.vmap(random_ep, in_axes=(None, 0, 0))(None, keys, act_keys)
+
+    def evaluate(agent_states):
+        return episodes(agent_states, jnp.asarray(False))
+
+    def evaluate_random(agent_states=None):
+        if agent_states is None:
+            return random_only()
+        metrics, _ = episodes(agent_states, jnp.asarray(True))
+        return jax.tree.map(lambda x: x[0], metrics)
 
     return evaluate, evaluate_random
 

@@ -247,7 +247,7 @@ def train(cfg: Config, resume: str | None = None) -> TrainResult:
         history = [h for h in read_jsonl(run_dir / "metrics.jsonl")
                    if h.get("chunk", 0) < start_chunk]
 
-    random_return = float(jnp.mean(evaluate_random()["return"]))
+    random_return = float(jnp.mean(evaluate_random(state.seeds.agent)["return"]))
     logger = RunLogger(run_dir, tensorboard=t.tensorboard,
                        progress_total=num_chunks * steps_per_chunk if t.progress else None,
                        resume_step=start_chunk * steps_per_chunk if resume else None

@@ -181,7 +181,7 @@ def train_from_config(cfg) -> Any:
     keys = jax.random.split(jax.random.PRNGKey(t.seed), t.num_seeds)
     carry = jax.jit(jax.vmap(lambda k: _init_seed(env, pc, t.num_envs, k)))(keys)
     chunk_fn = jax.jit(jax.vmap(make_chunk(env, pc, iters_per_chunk)))
-    random_return = float(jnp.mean(evaluate_random()["return"]))
+    random_return = float(jnp.mean(evaluate_random(carry.agent)["return"]))
     logger = RunLogger(run_dir, tensorboard=t.tensorboard,
                        progress_total=num_chunks * steps_per_chunk if t.progress else None)
     history: list[dict] = []
