@@ -133,7 +133,7 @@ def actor_loss(actor_params, batch: LossBatch, key, *, critic_params, log_alpha,
     the row's ``critic_weight`` (confidence times mask), combined by the module's rule: the
     actor is pulled towards the planner's action where the model is trusted. ``mean|Q|``
     (over the masked rows, stop-gradient) makes ``lambda`` free of the reward scale, as in
-    TD3+BC (Fujimoto & Gu 2021). No HVAT rows, or ``lambda = 0.0`` (a Python float): eq. 28
+    TD3+BC (Fujimoto & Gu 2021). No HVAT rows, or ``lambda = 0`` (a Python number): eq. 28
     exactly; a traced ``lambda`` (``sac.hvat_imitation_decay_steps``) keeps the term, times it.
     ``q_data = min Q(s, a_hvat) [B]`` (the critic loss's aux; ``sac.hvat_imitation_q_filter``)
     turns on the Q-filter of Nair et al. (2018): a row is imitated only where the critic rates
@@ -150,7 +150,7 @@ def actor_loss(actor_params, batch: LossBatch, key, *, critic_params, log_alpha,
     q = jnp.min(networks.critic(critic_params, batch.obs, a), axis=-1)
     loss = _weighted_mean(batch.mask, alpha * log_pi - q, batch.mask)
     gap = jnp.zeros(())
-    if batch.hvat is not None and not (isinstance(imitation, float) and imitation == 0.0):
+    if batch.hvat is not None and not (isinstance(imitation, (int, float)) and imitation == 0):
         d2 = jnp.sum((jnp.tanh(mean) - batch.action) ** 2, axis=-1)  # [B]
         q_scale = sg(_weighted_mean(batch.mask, jnp.abs(q), batch.mask))
         w_hvat = batch.hvat * batch.critic_weight  # 0 on real rows
