@@ -59,6 +59,7 @@ import json
 import math
 import shlex
 import sys
+import textwrap
 import time
 from pathlib import Path
 
@@ -153,7 +154,8 @@ def register_variant(spec: str) -> str:
     VARIANTS[name] = (base, over)
     METHODS[name] = dict(METHODS[base])
     desc = ", ".join(f"{k}={v}" for k, v in over.items())
-    LABELS[name] = ABLATION_LABELS[name] = f"{LABELS[base]}; {desc}"
+    # The variant's name first: it is what tells apart the curves of one figure.
+    LABELS[name] = ABLATION_LABELS[name] = f"{name}: {LABELS[base]}; {desc}"
     return name
 
 
@@ -441,8 +443,9 @@ def _plot(curves: dict, labels: dict, path: Path, title: str) -> None:
 
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for m, (steps, _, agg) in curves.items():
-        (line,) = ax.plot(steps, agg["point"], label=labels.get(m, m),
-                          lw=2.5 if m == "hvat_sac" else 1.5)
+        # Variant labels carry their overrides: wrapped, and the legend goes below the axes.
+        label = textwrap.fill(labels.get(m, m), 110, subsequent_indent="    ")
+        (line,) = ax.plot(steps, agg["point"], label=label, lw=2.5 if m == "hvat_sac" else 1.5)
         lo, hi = np.nan_to_num(agg["lo"], posinf=np.nan), np.nan_to_num(agg["hi"], posinf=np.nan)
         ax.fill_between(steps, lo, hi, color=line.get_color(), alpha=0.2)
     for th in THRESHOLDS:
@@ -450,9 +453,9 @@ def _plot(curves: dict, labels: dict, path: Path, title: str) -> None:
     ax.set_xlabel("env steps (per seed)")
     ax.set_ylabel("normalised score")
     ax.set_title(title, fontsize=9)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.tight_layout()  # before the legend, which savefig's tight box then takes in below
+    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.14))
+    fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
 
 

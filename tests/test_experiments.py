@@ -347,6 +347,7 @@ def test_compare_variant_overrides_after_the_budget(tmp_path, monkeypatch):
         assert v.sac.hidden_sizes == (32, 32)
         assert v.dynamics == base.dynamics and v.replay == base.replay
         assert "planner.horizon=3" in C.LABELS[name]
+        assert C.LABELS[name].startswith("hvat_sac_h3: ")  # the name tells the curves apart
         for bad, match in [("x=nosuch:planner.horizon=3", "unknown base"),
                            ("x=hvat_sac", "expected NAME=BASE"),
                            ("sac=hvat_sac:planner.horizon=3", "already a method"),
