@@ -402,17 +402,31 @@ def hvat_method(methods) -> str | None:
     return next((m for m in methods if m.startswith("hvat_sac")), None)
 
 
+def sac_baseline(method: str, methods) -> str:
+    """The SAC run an HVAT-SAC ``method`` is judged against: like for like.
+
+    ``sac_<suffix>`` when the study ran one and ``method`` ends with ``_<suffix>`` (a setting
+    the two share that is not HVAT's own, e.g. ``_w400`` for ``train.warmup_steps=400``:
+    ``hvat_sac_..._w400`` is compared with ``sac_w400``, not with the budget's SAC), the
+    longest such suffix when several match; else ``sac``."""
+    matches = [b for b in methods if b.startswith("sac_") and method.endswith(b[3:])]
+    return max(matches, key=len, default="sac")
+
+
 def _target(task: str, table: list[dict]) -> list[dict]:
     """The issue's target: HVAT-SAC steps <= 0.6x SAC's, CIs apart at the two hardest levels.
 
     The HVAT-SAC method is ``hvat_sac`` when the study ran it, else its first ``hvat_sac_*``
-    variant (e.g. a study of ``sac`` and ``hvat_sac_paper_planner`` only), named in the rows.
+    variant (e.g. a study of ``sac`` and ``hvat_sac_paper_planner`` only), named in the rows;
+    its SAC is ``sac_baseline``'s (``sac`` unless a ``sac_<suffix>`` shares its setting).
     """
     by = {(r["method"], r["threshold"]): r for r in table}
-    hv = hvat_method(dict.fromkeys(r["method"] for r in table))
+    methods = list(dict.fromkeys(r["method"] for r in table))
+    hv = hvat_method(methods)
+    base = sac_baseline(hv, methods) if hv else "sac"
     rows = []
     for th in THRESHOLDS:
-        h, s = by.get((hv, th)), by.get(("sac", th))
+        h, s = by.get((hv, th)), by.get((base, th))
         if h is None or s is None:
             continue
         ratio = (h["steps_iqm"] / s["steps_iqm"]
@@ -423,7 +437,7 @@ def _target(task: str, table: list[dict]) -> list[dict]:
                      "hvat_sac_steps": h["steps_iqm"],
                      "sac_steps": s["steps_iqm"], "ratio": ratio,
                      "ratio_ok": bool(math.isfinite(ratio) and ratio <= 0.6),
-                     "ci_non_overlapping": bool(apart)})
+                     "ci_non_overlapping": bool(apart), "sac_method": base})
     return rows
 
 

@@ -26,7 +26,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from experiments.compare import hvat_method  # noqa: E402
+from experiments.compare import hvat_method, sac_baseline  # noqa: E402
 
 THRESHOLDS = ("0.25", "0.5", "0.75", "0.9")
 
@@ -168,7 +168,8 @@ def _piece_id(compare: Path, task: str, method: str) -> tuple | None:
 
 def overview(compares: list[Path]) -> list[str]:
     """The "at a glance" section of a many-study ``RESULTS.md``: one row per (study, task,
-    HVAT-SAC variant) against the study's plain SAC, computed from each study's
+    HVAT-SAC variant) against the study's plain SAC (or the ``sac_<suffix>`` run that shares
+    the variant's ``_<suffix>`` setting, ``compare.sac_baseline``), computed from each study's
     ``table5_<task>.csv`` and ``final_<task>.csv`` only (no number typed by hand), and counts
     of how often the issue's target held (ratio <= 0.6 at every threshold, faster with the CIs
     apart at the two hardest) and of the verdicts at the hardest threshold."""
@@ -189,15 +190,16 @@ def overview(compares: list[Path]) -> list[str]:
         for task in meta.get("tasks", []):
             by = _by_method(_read(c / f"table5_{task}.csv"))
             fin = {r["method"]: r for r in _read(c / f"final_{task}.csv")}
-            if "sac" not in by:
-                continue
             for m in (m for m in by if m.startswith("hvat_sac")):
-                runs = (_piece_id(c, task, m), _piece_id(c, task, "sac"))
+                base = sac_baseline(m, by)
+                if base not in by:
+                    continue
+                runs = (_piece_id(c, task, m), _piece_id(c, task, base))
                 if None not in runs and runs in seen:  # pieces copied from an earlier study
                     repeats += 1
                     continue
                 seen.add(runs)
-                cells = [_ratio_cell(by[m].get(str(float(t))), by["sac"].get(str(float(t))))
+                cells = [_ratio_cell(by[m].get(str(float(t))), by[base].get(str(float(t))))
                          for t in THRESHOLDS]
                 ok = (all(math.isfinite(r) and r <= 0.6 for _, _, r in cells)
                       and all(v == "faster" for _, v, _ in cells[-2:]))
@@ -207,9 +209,10 @@ def overview(compares: list[Path]) -> list[str]:
                     total += 1
                     hard[cells[-1][1]] = hard.get(cells[-1][1], 0) + 1
                 label = f"`{c.name}`" + (" (tiny smoke budget)" if tiny else "")
-                final = "" if tiny else _final_cell(fin.get(m), fin.get("sac"))
+                final = "" if tiny else _final_cell(fin.get(m), fin.get(base))
                 target = "n/a" if tiny else "**yes**" if ok else "no"
-                md.append(f"| {i + 1}. {label} | {task} | `{m}` | "
+                against = "" if base == "sac" else f" (vs `{base}`)"
+                md.append(f"| {i + 1}. {label} | {task} | `{m}`{against} | "
                           + " | ".join(t for t, _, _ in cells) + f" | {final} | {target} |")
     counts = ", ".join(f"{k} in {v}" for k, v in sorted(hard.items()) if k)
     md += ["", f"The issue's target is met in **{met} of {total}** rows. At score 0.9 "
@@ -314,8 +317,11 @@ def build(compare: Path, fig14: Path, out: Path, write: bool = True) -> str:
         tgt = _read(compare / f"target_{task}.csv")
         if tgt:
             hv = tgt[0].get("hvat_method") or "hvat_sac"
+            base = tgt[0].get("sac_method") or "sac"
             md += ["### The issue's target on this task", "",
                    *([f"HVAT-SAC here is `{hv}`.", ""] if hv != "hvat_sac" else []),
+                   *([f"SAC here is `{base}` (the same setting as `{hv}`).", ""]
+                     if base != "sac" else []),
                    "| threshold | HVAT-SAC steps | SAC steps | ratio (target <= 0.6) | "
                    "CIs non-overlapping |", "|---|---|---|---|---|"]
             for r in tgt:

@@ -243,6 +243,14 @@ def test_report_overview_ratios_verdicts_and_copied_pieces(tmp_path):
     md = "\n".join(report.overview([a]))
     assert "`a` (tiny smoke budget) | reach | `hvat_sac` |" in md and "| n/a |" in md
     assert "met in **0 of 0** rows" in md
+    # A variant sharing a SAC variant's setting (suffix) is compared with that SAC.
+    w = _overview_study(tmp_path, "w", {
+        "sac": sac, "sac_w400": [(50, 40, 60)] * 4, "hvat_sac_w400": [(25, 20, 30)] * 4},
+        {"sac": (0.9, 0.8, 1.0), "sac_w400": (0.5, 0.4, 0.6), "hvat_sac_w400": (0.7, 0.65, 0.8)},
+        {"sac": ("runs/sac", 1.5), "sac_w400": ("runs/s4", 1.6), "hvat_sac_w400": ("runs/h4", 2)})
+    md = "\n".join(report.overview([w]))
+    assert ("| 1. `w` | reach | `hvat_sac_w400` (vs `sac_w400`) | **0.50** | **0.50** | **0.50** "
+            "| **0.50** | **0.700 vs 0.500, higher** | **yes** |") in md
 
 
 def test_compare_variant_configs(tmp_path):
@@ -285,7 +293,33 @@ def test_target_uses_the_studys_hvat_variant():
     table += [row("hvat_sac", th, 800.0, 700.0, 850.0) for th in compare.THRESHOLDS]
     t = compare._target("reach", table)
     assert all(r["hvat_method"] == "hvat_sac" and r["ratio"] == 0.8 and not r["ratio_ok"]
-               and r["ci_non_overlapping"] for r in t)
+               and r["ci_non_overlapping"] and r["sac_method"] == "sac" for r in t)
+
+
+def test_sac_baseline_is_like_for_like():
+    """An HVAT-SAC variant whose name ends with a SAC variant's suffix (a setting both share,
+    e.g. a shorter warm-up) is judged against that SAC, the longest suffix winning; everything
+    else against ``sac``; ``_target`` uses it (ratios by hand)."""
+    from experiments import compare
+
+    methods = ["sac", "sac_w400", "sac_lr_w400", "hvat_sac_p25_w400", "hvat_sac_lr_w400",
+               "hvat_sac", "hvat_sac_w4000"]
+    assert compare.sac_baseline("hvat_sac_p25_w400", methods) == "sac_w400"
+    assert compare.sac_baseline("hvat_sac_lr_w400", methods) == "sac_lr_w400"
+    assert compare.sac_baseline("hvat_sac", methods) == "sac"
+    assert compare.sac_baseline("hvat_sac_w4000", methods) == "sac"  # not "_w400"
+    assert compare.sac_baseline("hvat_sac_p25_w400", ["sac"]) == "sac"
+
+    def row(m, th, iqm):
+        return {"method": m, "threshold": th, "steps_iqm": iqm, "steps_lo": iqm - 10.0,
+                "steps_hi": iqm + 10.0}
+
+    table = [row(m, th, v) for m, v in (("sac", 1000.0), ("sac_w400", 400.0),
+                                        ("hvat_sac_p25_w400", 200.0))
+             for th in compare.THRESHOLDS]
+    t = compare._target("reach", table)
+    assert all(r["sac_method"] == "sac_w400" and r["ratio"] == 0.5 and r["ratio_ok"]
+               and r["sac_steps"] == 400.0 for r in t)
 
 
 def test_committed_results_md_regenerates_from_the_committed_studies(tmp_path):
