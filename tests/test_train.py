@@ -238,6 +238,53 @@ def test_hvat_diagnostics_oracle():
     np.testing.assert_allclose(m["hvat_diag/one_step_error_max"], 100.0, rtol=1e-4)
 
 
+def test_hvat_diagnostics_by_block_and_pointer_angle():
+    # A stand-in pointer whose state is one block (cos, sin, theta_dot) turned by 0.1 u0 a step:
+    # an exact plan has zero error in the block and the angle; turning every final planned
+    # state by d more gives an angle error d / H per transition and d at H, the angle change
+    # is the mean |0.1 u0|, and the block's relative error is its error over its true change.
+    import types
+
+    def turn(x, u):
+        th = jnp.arctan2(x[1], x[0]) + 0.1 * jnp.clip(u[0], -1, 1)
+        return jnp.stack([jnp.cos(th), jnp.sin(th), u[0]])
+
+    env = types.SimpleNamespace(true_model_step=lambda p, x, u: turn(x, u),
+                                cost=lambda x, u, g: jnp.sum((x[:2] - g) ** 2),
+                                state_size=3, action_size=2,
+                                state_blocks={"pointer": slice(0, 3)})
+    cfg = tiny(**{"planner.horizon": 4})
+    k_th, k_u, k_dyn = jax.random.split(jax.random.key(1), 3)
+    B, H, d = 3, cfg.planner.horizon, 0.05
+    th0 = jax.random.uniform(k_th, (B,), minval=-3.0, maxval=3.0)
+    s0 = jnp.stack([jnp.cos(th0), jnp.sin(th0), jnp.zeros(B)], -1)
+    U = jax.random.uniform(k_u, (B, H, env.action_size), minval=-1.0, maxval=1.0)
+    X = jax.vmap(lambda x0, u: planner.rollout(env.true_model_step, (), x0, u))(s0, U)
+    dstate = dexjax.dynamics.init(k_dyn, cfg.dynamics, env.state_size, env.action_size)
+    flat_s, flat_a = X[:, :-1].reshape(B * H, -1), U.reshape(B * H, -1)
+    real = Transition(obs=None, action=flat_a, reward=None, next_obs=None, terminated=None,
+                      truncated=None, s=flat_s, next_s=X[:, 1:].reshape(B * H, -1), goal=None,
+                      conf=None)
+    goals = jnp.zeros((B, 2))
+    diag = jax.jit(lambda X: step_lib.hvat_diagnostics(env, dstate.params, X, U, goals,
+                                                       jnp.ones(B * H), real))
+    m = {k: float(v) for k, v in diag(X).items()}
+    for k in ("relative_error_pointer", "pointer_angle_error", "pointer_angle_drift_final"):
+        assert abs(m[f"hvat_diag/{k}"]) < 2e-5, (k, m)
+    np.testing.assert_allclose(m["hvat_diag/pointer_angle_change"],
+                               float(jnp.abs(0.1 * U[..., 0]).mean()), rtol=1e-4)
+    th_end = jnp.arctan2(X[:, H, 1], X[:, H, 0]) + d
+    X_bad = X.at[:, H, 0].set(jnp.cos(th_end)).at[:, H, 1].set(jnp.sin(th_end))
+    m = {k: float(v) for k, v in diag(X_bad).items()}
+    np.testing.assert_allclose(m["hvat_diag/pointer_angle_error"], d / H, rtol=1e-3)
+    np.testing.assert_allclose(m["hvat_diag/pointer_angle_drift_final"], d, rtol=1e-3)
+    moved = float(jnp.abs(X[:, 1:] - X[:, :-1]).sum())
+    wrong = float(jnp.abs(X_bad[:, H] - X[:, H]).sum())
+    np.testing.assert_allclose(m["hvat_diag/relative_error_pointer"], wrong / moved, rtol=1e-3)
+    # the real sample's error is the untrained model's own, so only its finiteness is checked
+    assert np.isfinite(m["hvat_diag/relative_error_pointer_real"])
+
+
 @pytest.mark.slow  # a second compile of the whole HVAT step with the simulator inside (~200 s)
 def test_hvat_diagnostics_leave_training_unchanged(built):
     # train.hvat_diagnostics only measures: the state after two chunks is bit-identical to
@@ -256,7 +303,8 @@ def test_hvat_diagnostics_leave_training_unchanged(built):
     for a, b in zip(jax.tree.leaves(s), jax.tree.leaves(s_d)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     diag = {k: v for k, v in m_d.items() if k.startswith("hvat_diag/")}
-    assert len(diag) == 12 and not any(k.startswith("hvat_diag/") for k in m)
+    blocks = b_d.eval_env.state_blocks  # reach: 5 blocks, a planned and a real error each
+    assert len(diag) == 12 + 2 * len(blocks) and not any(k.startswith("hvat_diag/") for k in m)
     red = train_loop.reduce_chunk(m_d)
     assert float(np.asarray(m_d["hvat/rounds"]).sum()) > 0
     assert all(np.isfinite(red[k]) for k in diag)

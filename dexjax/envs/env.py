@@ -74,6 +74,10 @@ class HandEnv:
         self.observation_size = self.state_size + self.task.goal_feature_size
         self.episode_length = cfg.episode_length
         self.physics_size = self.hand.nx
+        self.state_blocks = dict(H.STATE_BLOCKS, **(
+            {"pointer": H.S_POINTER} if self.hand.has_pointer else {}))
+        """``{name: slice}`` of the model state's blocks (``dexjax.envs.hand``), for
+        diagnostics that break an error down by what it is an error of."""
         self._reset_jit = jax.jit(self._reset)
         self._step_jit = jax.jit(self._step)
 

@@ -49,6 +49,9 @@ S_TIP = slice(18, 24)
 S_TIPV = slice(24, 30)
 S_POINTER = slice(30, 33)   # cos, sin, theta_dot / 10
 
+STATE_BLOCKS = {"q": S_Q, "qd": S_QD, "tau": S_TAU, "tip": S_TIP, "tipv": S_TIPV}
+"""Named blocks of the hand's model state (the table above); ``pointer`` adds ``S_POINTER``."""
+
 # Reset posture of the hand: nearly straight fingers, clear of the pointer for any blade angle.
 REST_QPOS = np.array([0.0, 0.0, 0.3, 0.0, 0.0, 0.3])
 REST_NOISE = 0.05  # rad, uniform

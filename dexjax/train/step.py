@@ -182,7 +182,12 @@ def hvat_diagnostics(env, params: Any, X: jax.Array, U: jax.Array, goals: jax.Ar
       and ``one_step_error_max`` over the round's transitions; ``outside_real_range``: the
       fraction of planned next states with a component outside the ``[min, max]`` of the
       real sample's states (plans that leave the data, where the critic extrapolates).
-      Non-finite planned transitions are left out. The simulator's
+      Where ``env.state_blocks`` names the state's blocks (``HandEnv``), the relative errors
+      broken down by block, ``relative_error_<block>`` and ``relative_error_<block>_real``;
+      with a pointer also ``pointer_angle_error`` (mean wrapped angle, rad, between model and
+      simulator ``s'``), ``pointer_angle_change`` (the simulator's own mean |change| of the
+      angle a step, its scale) and ``pointer_angle_drift_final`` (the open-loop angle gap at
+      ``H``). Non-finite planned transitions are left out. The simulator's
       step from a model state starts its contact solver cold (``HandEnv.true_model_step``),
       so the reference itself can differ from a real step by the solver's residual.
     """
@@ -217,7 +222,25 @@ def hvat_diagnostics(env, params: Any, X: jax.Array, U: jax.Array, goals: jax.Ar
     seen = jnp.concatenate([real.s, real.next_s], 0)
     lo, hi = seen.min(0), seen.max(0)
     outside = jnp.any((s_model < lo) | (s_model > hi), -1).astype(jnp.float32)
-    return {
+    by_block = {}
+    for name, sl in getattr(env, "state_blocks", {}).items():
+        e = clean(jnp.sum(jnp.abs(s_model - s_true)[:, sl], -1)).sum()
+        moved = clean(jnp.sum(jnp.abs(s_true - s)[:, sl], -1)).sum()
+        by_block[f"hvat_diag/relative_error_{name}"] = e / jnp.maximum(moved, 1e-12)
+        by_block[f"hvat_diag/relative_error_{name}_real"] = real_err[:, sl].sum() / jnp.maximum(
+            jnp.abs(real.next_s - real.s)[:, sl].sum(), 1e-12)
+    if "pointer" in getattr(env, "state_blocks", {}):
+        sl = env.state_blocks["pointer"]
+        gap = lambda x, y: jnp.abs(jnp.arctan2(  # noqa: E731  wrapped angle between (cos, sin)
+            x[..., 1] * y[..., 0] - x[..., 0] * y[..., 1],
+            x[..., 0] * y[..., 0] + x[..., 1] * y[..., 1]))
+        by_block["hvat_diag/pointer_angle_error"] = clean(
+            gap(s_model[:, sl], s_true[:, sl])).sum() / n_ok
+        by_block["hvat_diag/pointer_angle_change"] = clean(
+            gap(s_true[:, sl], s[:, sl])).sum() / n_ok
+        by_block["hvat_diag/pointer_angle_drift_final"] = jnp.where(
+            drift_ok, gap(X_true[:, H, sl], X[:, H, sl]), 0.0).sum() / n_drift
+    return by_block | {
         "hvat_diag/one_step_error": err.sum() / n_ok,
         "hvat_diag/one_step_error_p95": jnp.nanquantile(jnp.where(ok > 0, err, jnp.nan), 0.95),
         "hvat_diag/one_step_error_max": err.max(),
