@@ -79,6 +79,12 @@ class DynamicsConfig:
     confidence_scale: float = 1.0
     """Confidence rule: conf = clip(confidence_scale * u_ref / (u + eps), 0, 1), see
     ``dexjax.dynamics.confidence``."""
+    angle_prior: bool = False
+    """Pointer only: model the pointer's hinge with a kinematic prior (``θ' = θ + θ̇ dt + y``,
+    the generator learning ``y`` and ``Δθ̇``, ``(cos, sin)`` rebuilt on the unit circle; see
+    ``dexjax.dynamics.encode_delta``). Off (the paper's eq. 2, ``Δcos``, ``Δsin`` learnt as
+    they are) by default; issue 7's probe found the plain model no better than "no change" on
+    the pointer block."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -511,6 +517,9 @@ class Config:
             raise ValueError(f"replay.hvat_capacity ({r.hvat_capacity}) must be >= one HVAT round "
                              f"(train.plan_batch * planner.horizon = {t.plan_batch * p.horizon})")
 
+        if d.angle_prior and e.task != "pointer":
+            raise ValueError("dynamics.angle_prior models the pointer's hinge and needs "
+                             f"env.task='pointer', got env.task={e.task!r}")
         _choice("train.agent", t.agent, AGENTS)
         _choice("train.hvat_dynamics", t.hvat_dynamics, ("model", "true"))
         if t.hvat and t.hvat_dynamics == "true" and e.impl != "jax":

@@ -332,3 +332,71 @@ def test_fig9_experiment_tiny(tmp_path):
     assert out.returncode == 0, out.stderr[-3000:]
     for name in ("fig9.png", "fig9.csv", "summary.md"):
         assert (tmp_path / name).exists()
+
+
+HINGE = (1, 2, 3, 0.2)  # state [x, cos θ, sin θ, v]: θ turns by 0.2 v a step
+
+
+def hinge_step(s, a):
+    """A damped hinge pushed by a0 plus a linear x, semi-implicit like MuJoCo: θ turns by the
+    NEW velocity, so the prior θ + 0.2 v is off by 0.2 (v' - v) and the net must learn that."""
+    v = 0.95 * s[3] + 0.3 * a[0]
+    th = jnp.arctan2(s[2], s[1]) + 0.2 * v
+    return jnp.stack([0.9 * s[0] + 0.1 * a[1], jnp.cos(th), jnp.sin(th), v])
+
+
+def hinge_batch(key, size):
+    k_th, k_v, k_x, k_a = jax.random.split(key, 4)
+    th = jax.random.uniform(k_th, (size,), minval=-jnp.pi, maxval=jnp.pi)
+    s = jnp.stack([jax.random.normal(k_x, (size,)), jnp.cos(th), jnp.sin(th),
+                   jax.random.normal(k_v, (size,))], -1)
+    a = jax.random.uniform(k_a, (size, M), minval=-1.0, maxval=1.0)
+    z = jnp.zeros(size)
+    return Transition(obs=s, action=a, reward=z, next_obs=s, terminated=z, truncated=z, s=s,
+                      next_s=jax.vmap(hinge_step)(s, a), goal=jnp.zeros((size, 1)), conf=z + 1)
+
+
+def test_angle_prior_encode_decode_round_trip():
+    # decode(encode(s, s1)) = s1 for any hinge angles (wrapping across ±π included); a free
+    # spin θ' = θ + k v encodes to 0 in the hinge's angle entries; without the prior the
+    # target is eq. 2's plain Δs.
+    b = hinge_batch(jax.random.key(3), 64)
+    th1 = jnp.arange(64.0)  # every angle, wrapped
+    s1 = b.next_s.at[:, 1:3].set(jnp.stack([jnp.cos(th1), jnp.sin(th1)], -1))
+    y = dyn.encode_delta(HINGE, b.s, s1)
+    np.testing.assert_allclose(dyn.decode_delta(HINGE, b.s, y), s1, atol=1e-5)
+    np.testing.assert_array_equal(dyn.encode_delta(None, b.s, s1), s1 - b.s)
+    np.testing.assert_allclose(dyn.decode_delta(None, b.s, s1 - b.s), s1, atol=1e-6)
+    th = jnp.arctan2(b.s[:, 2], b.s[:, 1]) + 0.2 * b.s[:, 3]
+    free = b.s.at[:, 1].set(jnp.cos(th)).at[:, 2].set(jnp.sin(th))  # constant velocity
+    y = dyn.encode_delta(HINGE, b.s, free)
+    np.testing.assert_allclose(y[:, 1:], 0.0, atol=1e-5)
+    y = dyn.encode_delta(HINGE, b.s, b.next_s)  # the residual is 0.2 (v' - v)
+    np.testing.assert_allclose(y[:, 1], 0.2 * (b.next_s[:, 3] - b.s[:, 3]), atol=1e-5)
+
+
+def test_angle_prior_learns_the_hinge_better():
+    # The same ensemble, updates and data: with the prior the hinge's next (cos, sin) stay on
+    # the unit circle and their one-step error is well below the plain model's.
+    train, test = hinge_batch(jax.random.key(4), 2048), hinge_batch(jax.random.key(5), 512)
+
+    def fit(angle):
+        state = dyn.init(jax.random.key(1), CFG, N, M, angle)
+
+        @jax.jit
+        def run(state, key):
+            return jax.lax.scan(lambda st, k: (dyn.update(st, train, k)[0], None), state,
+                                jax.random.split(key, 400))[0]
+
+        p = run(state, jax.random.key(2)).params
+        pred = jax.vmap(dyn.predict, in_axes=(None, 0, 0))(p, test.s, test.action)
+        return pred, float(jnp.abs(pred - test.next_s)[:, 1:3].mean())
+
+    pred, err_prior = fit(HINGE)
+    _, err_plain = fit(None)
+    np.testing.assert_allclose(jnp.linalg.norm(pred[:, 1:3], axis=-1), 1.0, atol=1e-5)
+    assert err_prior < 0.5 * err_plain, (err_prior, err_plain)
+    with pytest.raises(ValueError, match="angle_prior"):
+        from dexjax.config import Config
+
+        Config().replace(**{"dynamics.angle_prior": True, "env.task": "reach"}).validate()

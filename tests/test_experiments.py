@@ -120,7 +120,7 @@ def test_compare_and_report_tiny(tmp_path, oracle_cache):
 
     out = tmp_path / "compare"
     compare.main(["--tiny", "--tasks", "pointer", "--methods", "hvat_sac,sac,ppo",
-                  "--ablations", "off", "--out", str(out), "--reps", "200"])
+                  "--ablations", "off", "--out", str(out), "--reps", "200", "--checkpoint"])
     for f in ("fig12_pointer.png", "table5_pointer.csv", "final_pointer.csv",
               "target_pointer.csv", "compare.md", "runs/pointer/ppo.csv"):
         assert (out / f).exists(), f
@@ -130,6 +130,42 @@ def test_compare_and_report_tiny(tmp_path, oracle_cache):
     assert "Tiny smoke budget" in md and "Table 5" in md
     both = report.build_many([out, out], tmp_path / "nofig14", tmp_path / "R2.md")
     assert "# Study 2 of 2" in both and both.count("### Env steps to first reach") == 2
+    # the model probe restores the HVAT-SAC piece's final checkpoint and writes its tables
+    from experiments import model_probe
+
+    rows = model_probe.main(["--run", str(out / "train_runs" / "pointer-hvat_sac"), "--seeds",
+                             "1", "--updates", "2", "--out", str(tmp_path / "probe")])
+    got = {(r["model"], r["subset"], r["block"]) for r in rows}
+    assert {(m, "all", "pointer") for m in model_probe.MODELS} <= got
+    assert all(math.isfinite(r["rel_error"]) for r in rows if r["subset"] == "all")
+    assert "pointer_moving" in (tmp_path / "probe" / "probe.md").read_text()
+
+
+def test_model_probe_const_velocity_and_relative_errors():
+    # A pointer turning at its own velocity is predicted exactly by const_velocity_step; a
+    # prediction off by e in one dimension of one block has relative error e / that block's
+    # true change, and only the masked rows count.
+    import jax
+    import jax.numpy as jnp
+
+    from dexjax.envs import hand as H
+    from experiments import model_probe
+
+    sl, dt = H.S_POINTER, 0.02
+    th = jnp.array([0.3, -2.9, 3.1])
+    w = jnp.array([0.5, -1.2, 2.0])  # scaled velocity (x POINTER_VEL_SCALE rad/s)
+    s = jnp.zeros((3, H.S_POINTER.stop)).at[:, sl].set(jnp.stack([jnp.cos(th), jnp.sin(th), w], -1))
+    th1 = th + w * H.POINTER_VEL_SCALE * dt
+    s1 = s.at[:, sl].set(jnp.stack([jnp.cos(th1), jnp.sin(th1), w], -1)).at[:, 0].add(0.1)
+    pred = jax.vmap(lambda x: model_probe.const_velocity_step(x, sl, dt, H.POINTER_VEL_SCALE))(s)
+    blocks = {"q": H.S_Q, "pointer": sl}
+    r = model_probe.relative_errors(pred, s, s1, blocks, jnp.ones(3, bool))
+    assert r["pointer"] < 1e-5 and abs(r["q"] - 1.0) < 1e-6  # q moved, predicted unchanged
+    e = 0.01
+    r = model_probe.relative_errors(pred.at[1, sl.start].add(e), s, s1, blocks,
+                                    jnp.array([False, True, False]))
+    moved = float(jnp.abs(s1[1, sl] - s[1, sl]).sum())
+    np.testing.assert_allclose(r["pointer"], e / moved, rtol=1e-4)
 
 
 @pytest.mark.slow

@@ -14,13 +14,13 @@ from dexjax.dynamics.gan import (DynamicsState, discriminator_loss, discriminato
                                  generator_loss, generator_objective, init, make_nets,
                                  make_optimizers, trace_count, update)
 from dexjax.dynamics.model import (DynamicsParams, Normalizer, confidence,
-                                   confidence_from_uncertainty, fold, member_deltas, predict,
-                                   predict_members, uncertainty)
+                                   confidence_from_uncertainty, decode_delta, encode_delta, fold,
+                                   member_deltas, predict, predict_members, uncertainty)
 
 __all__ = [
     "DynamicsParams", "DynamicsState", "Normalizer", "confidence", "confidence_from_uncertainty",
-    "discriminator_loss", "discriminator_objective", "fold", "generator_loss",
-    "generator_objective",
+    "decode_delta", "discriminator_loss", "discriminator_objective", "encode_delta", "fold",
+    "generator_loss", "generator_objective",
     "init", "long_span_error", "long_span_error_fn", "long_span_errors", "long_span_rollout",
     "make_nets", "make_optimizers", "member_deltas", "predict", "predict_members",
     "short_span_error", "short_span_error_fn", "short_span_errors", "trace_count",

@@ -40,6 +40,8 @@ from dexjax.config import DynamicsConfig
 from dexjax.dynamics.model import (
     DynamicsParams,
     Normalizer,
+    decode_delta,
+    encode_delta,
     member_delta_norm,
     normalise_input,
     normalise_state,
@@ -99,8 +101,10 @@ def make_nets(cfg: DynamicsConfig, state_size: int) -> tuple[PolarNet, PolarNet]
     return PolarNet(out_size=state_size, **kw), PolarNet(out_size=1, **kw)
 
 
-def init(key: Array, cfg: DynamicsConfig, state_size: int, action_size: int) -> DynamicsState:
-    """Initialises ES generator/discriminator pairs (independent keys) and their optimisers."""
+def init(key: Array, cfg: DynamicsConfig, state_size: int, action_size: int,
+         angle: tuple[int, int, int, float] | None = None) -> DynamicsState:
+    """Initialises ES generator/discriminator pairs (independent keys) and their optimisers.
+    ``angle``: ``DynamicsParams.angle`` (a hinge modelled with the kinematic prior), or None."""
     gen_def, disc_def = make_nets(cfg, state_size)
     k_gen, k_disc = jax.random.split(key)
     es = cfg.ensemble_size
@@ -111,7 +115,7 @@ def init(key: Array, cfg: DynamicsConfig, state_size: int, action_size: int) -> 
     gen_tx, disc_tx = make_optimizers(cfg)
     params = DynamicsParams(gen=gen, norm=Normalizer.identity(state_size, action_size),
                             u_ref=jnp.zeros(()), gen_def=gen_def, state_size=state_size,
-                            action_size=action_size)
+                            action_size=action_size, angle=angle)
     return DynamicsState(params=params, disc=disc, gen_opt=jax.vmap(gen_tx.init)(gen),
                          disc_opt=jax.vmap(disc_tx.init)(disc), step=jnp.zeros((), jnp.int32),
                          cfg=cfg, disc_def=disc_def)
@@ -147,16 +151,19 @@ def _disc_logit(disc_def: PolarNet, disc_p: Any, norm: Normalizer, s_next: Array
 
 
 def generator_loss(gen_p: Any, disc_p: Any, batch: tuple[Array, Array, Array], norm: Normalizer,
-                   gen_def: PolarNet, disc_def: PolarNet, cfg: DynamicsConfig
+                   gen_def: PolarNet, disc_def: PolarNet, cfg: DynamicsConfig,
+                   angle: tuple[int, int, int, float] | None = None
                    ) -> tuple[Array, dict[str, Array]]:
-    """Eq. 3 for one member. ``batch = (s [B, n], a [B, m], s_next [B, n])``.
+    """Eq. 3 for one member. ``batch = (s [B, n], a [B, m], s_next [B, n])``; ``angle`` is
+    ``DynamicsParams.angle`` (targets and ``s_hat`` through ``encode_delta`` /
+    ``decode_delta``).
 
     Returns ``(loss, aux)``; ``aux["s_hat"]`` is ``ŝ_{t+1} [B, n]`` (for the discriminator).
     """
     s, a, s1 = batch
     dn_pred = member_delta_norm(gen_def, gen_p, norm, s, a)
-    dn_true = jax.lax.stop_gradient((s1 - s - norm.out_mean) / norm.out_std)
-    s_hat = s + dn_pred * norm.out_std + norm.out_mean
+    dn_true = jax.lax.stop_gradient((encode_delta(angle, s, s1) - norm.out_mean) / norm.out_std)
+    s_hat = decode_delta(angle, s, dn_pred * norm.out_std + norm.out_mean)
     if cfg.chi == 0.0:
         logit_fake = jnp.zeros(s.shape[0])
     else:
@@ -192,7 +199,7 @@ def _member_step(state: DynamicsState, norm: Normalizer, data: tuple[Array, Arra
     idx = jax.random.randint(key, (cfg.batch_size,), 0, data[0].shape[0])
     mb = tuple(x[idx] for x in data)
     (g_loss, g_aux), g_grad = jax.value_and_grad(generator_loss, has_aux=True)(
-        gen_p, disc_p, mb, norm, gen_def, disc_def, cfg)
+        gen_p, disc_p, mb, norm, gen_def, disc_def, cfg, state.params.angle)
     (d_loss, d_aux), d_grad = jax.value_and_grad(discriminator_loss, has_aux=True)(
         disc_p, g_aux["s_hat"], mb, norm, disc_def, cfg)
     g_upd, gen_opt = gen_tx.update(g_grad, gen_opt, gen_p)
@@ -207,7 +214,7 @@ def _member_step(state: DynamicsState, norm: Normalizer, data: tuple[Array, Arra
 def _update(state: DynamicsState, s: Array, a: Array, s1: Array, key: Array):
     _TRACE_COUNT[0] += 1
     p = state.params
-    norm = p.norm.update(jnp.concatenate([s, a], -1), s1 - s)
+    norm = p.norm.update(jnp.concatenate([s, a], -1), encode_delta(p.angle, s, s1))
     keys = jax.random.split(key, state.cfg.ensemble_size)
     step_fn = lambda *xs: _member_step(state, norm, (s, a, s1), *xs)  # noqa: E731
     gen, disc, gen_opt, disc_opt, m = jax.vmap(step_fn)(p.gen, state.disc, state.gen_opt,

@@ -87,6 +87,9 @@ class DynamicsParams:
       gen_def: the generator's ``PolarNet`` definition (static); a ``FoldedPolarNet`` after
         ``fold`` (evaluation only).
       state_size, action_size: ``n`` and ``m`` (static).
+      angle: ``(i_cos, i_sin, i_vel, k)`` or None (static): a hinge in the state as
+        ``(cos θ, sin θ, v)`` with angular velocity ``k v`` per control step, modelled with the
+        kinematic prior of ``encode_delta`` (``DynamicsConfig.angle_prior``); None = eq. 2.
     """
 
     gen: Any
@@ -95,6 +98,7 @@ class DynamicsParams:
     gen_def: PolarNet | FoldedPolarNet = struct.field(pytree_node=False)
     state_size: int = struct.field(pytree_node=False)
     action_size: int = struct.field(pytree_node=False)
+    angle: tuple[int, int, int, float] | None = struct.field(pytree_node=False, default=None)
 
 
 def fold(params: DynamicsParams) -> DynamicsParams:
@@ -115,6 +119,40 @@ def fold(params: DynamicsParams) -> DynamicsParams:
 
     gen = jax.vmap(one)(params.gen)
     return params.replace(gen=gen, gen_def=nets[0])
+
+
+def _wrap(x: Array) -> Array:
+    return jnp.arctan2(jnp.sin(x), jnp.cos(x))
+
+
+def encode_delta(angle: tuple[int, int, int, float] | None, s: Array, s1: Array) -> Array:
+    """The generator's target ``y [..., n]`` for the transition ``s -> s1`` (``[..., n]``).
+
+    Without ``angle``: ``y = s1 - s``, eq. 2's ``Δs``. With ``angle = (ic, is, iv, k)`` the
+    hinge's entries change meaning: ``y[ic]`` is the rotation beyond the constant-velocity
+    step, ``wrap(θ1 - θ) - k v`` (``θ = atan2(s[is], s[ic])``, ``v = s[iv]``), ``y[is] = 0``
+    (unused), and ``y[iv] = s1[iv] - s[iv]`` as before. A free-spinning or resting hinge then
+    has ``y ≈ 0``, where plain ``Δcos, Δsin`` are products of angle and velocity that a small
+    network fits poorly (issue 7's probe: worse than predicting no change on the pointer).
+    """
+    y = s1 - s
+    if angle is None:
+        return y
+    ic, is_, iv, k = angle
+    th, th1 = jnp.arctan2(s[..., is_], s[..., ic]), jnp.arctan2(s1[..., is_], s1[..., ic])
+    y = y.at[..., ic].set(_wrap(th1 - th) - k * s[..., iv])
+    return y.at[..., is_].set(0.0)
+
+
+def decode_delta(angle: tuple[int, int, int, float] | None, s: Array, y: Array) -> Array:
+    """Inverse of ``encode_delta``: the next state ``[..., n]`` from ``s`` and ``y``. With
+    ``angle`` the hinge's next ``(cos, sin)`` lie on the unit circle by construction."""
+    s1 = s + y
+    if angle is None:
+        return s1
+    ic, is_, iv, k = angle
+    th1 = jnp.arctan2(s[..., is_], s[..., ic]) + k * s[..., iv] + y[..., ic]
+    return s1.at[..., ic].set(jnp.cos(th1)).at[..., is_].set(jnp.sin(th1))
 
 
 def normalise_input(norm: Normalizer, s: Array, a: Array) -> Array:
@@ -142,22 +180,24 @@ def member_delta(gen_def: PolarNet, gen_member: Any, norm: Normalizer, s: Array,
 
 
 def member_deltas(params: DynamicsParams, s: Array, a: Array) -> Array:
-    """``Δs`` of every member: ``s [n]``, ``a [m]`` -> ``[ES, n]``."""
+    """``Δs`` of every member (``encode_delta``'s ``y`` with ``params.angle``): ``s [n]``,
+    ``a [m]`` -> ``[ES, n]``."""
     f = lambda g: member_delta(params.gen_def, g, params.norm, s, a)  # noqa: E731
     return jax.vmap(f)(params.gen)
 
 
 def predict_members(params: DynamicsParams, s: Array, a: Array) -> Array:
     """Per-member next states ``s + Δs_i``: ``s [n]``, ``a [m]`` -> ``[ES, n]``."""
-    return s + member_deltas(params, s, a)
+    return decode_delta(params.angle, s, member_deltas(params, s, a))
 
 
 def predict(params: DynamicsParams, s: Array, a: Array) -> Array:
     """Ensemble-mean next state ``s + mean_i Δs_i`` (eq. 2): ``s [n]``, ``a [m]`` -> ``[n]``.
 
     This is the planner's ``dynamics_fn(dyn_params, x, u)``; differentiable in ``s`` and ``a``.
+    With ``params.angle`` the members' mean ``y`` is decoded by ``decode_delta``.
     """
-    return s + jnp.mean(member_deltas(params, s, a), 0)
+    return decode_delta(params.angle, s, jnp.mean(member_deltas(params, s, a), 0))
 
 
 def uncertainty(params: DynamicsParams, s: Array, a: Array) -> Array:

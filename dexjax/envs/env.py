@@ -78,6 +78,11 @@ class HandEnv:
             {"pointer": H.S_POINTER} if self.hand.has_pointer else {}))
         """``{name: slice}`` of the model state's blocks (``dexjax.envs.hand``), for
         diagnostics that break an error down by what it is an error of."""
+        self.model_angle = ((H.S_POINTER.start, H.S_POINTER.start + 1, H.S_POINTER.start + 2,
+                             H.POINTER_VEL_SCALE * cfg.ctrl_dt) if self.hand.has_pointer else None)
+        """The pointer hinge as ``DynamicsParams.angle`` ``(i_cos, i_sin, i_vel, k)``: its
+        state entries and ``k`` = radians a control step per unit of its scaled velocity
+        (``dynamics.angle_prior``); None without a pointer."""
         self._reset_jit = jax.jit(self._reset)
         self._step_jit = jax.jit(self._step)
 

@@ -278,7 +278,8 @@ def make(cfg: Config, env) -> tuple[Callable, Callable]:
     def init_seed(key: jax.Array) -> SeedState:
         k_env, k_agent, k_dyn, k_next = jax.random.split(key, 4)
         env_state = jax.vmap(env.reset)(jax.random.split(k_env, N))
-        dyn_state = (dyn.init(k_dyn, cfg.dynamics, env.state_size, env.action_size)
+        dyn_state = (dyn.init(k_dyn, cfg.dynamics, env.state_size, env.action_size,
+                              env.model_angle if cfg.dynamics.angle_prior else None)
                      if use_model else None)
         return SeedState(
             env=env_state,
