@@ -73,9 +73,12 @@ def pointer_angle(s: jax.Array, sl: slice) -> jax.Array:
 
 
 def const_velocity_step(s: jax.Array, sl: slice, ctrl_dt: float, vel_scale: float) -> jax.Array:
-    """``s [n] -> [n]``: the hand unchanged, the pointer turned by its own velocity."""
-    th = pointer_angle(s, sl) + s[sl][2] * vel_scale * ctrl_dt
-    return s.at[sl].set(jnp.stack([jnp.cos(th), jnp.sin(th), s[sl][2]]))
+    """``s [n] -> [n]``: the hand unchanged, the pointer turned by its own velocity: the angle
+    prior's ``decode_delta`` with nothing learnt (``y = 0``)."""
+    from dexjax.dynamics import decode_delta
+
+    angle = (sl.start, sl.start + 1, sl.start + 2, vel_scale * ctrl_dt)
+    return decode_delta(angle, s, jnp.zeros_like(s))
 
 
 def relative_errors(pred: jax.Array, s: jax.Array, s1: jax.Array, blocks: dict,

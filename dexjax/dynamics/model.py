@@ -187,7 +187,8 @@ def member_deltas(params: DynamicsParams, s: Array, a: Array) -> Array:
 
 
 def predict_members(params: DynamicsParams, s: Array, a: Array) -> Array:
-    """Per-member next states ``s + Δs_i``: ``s [n]``, ``a [m]`` -> ``[ES, n]``."""
+    """Per-member next states ``s + Δs_i`` (``decode_delta`` with ``params.angle``):
+    ``s [n]``, ``a [m]`` -> ``[ES, n]``."""
     return decode_delta(params.angle, s, member_deltas(params, s, a))
 
 
