@@ -85,6 +85,11 @@ class DynamicsConfig:
     ``dexjax.dynamics.encode_delta``). Off (the paper's eq. 2, ``Δcos``, ``Δsin`` learnt as
     they are) by default; issue 7's probe found the plain model no better than "no change" on
     the pointer block."""
+    rollout_steps: int = 1
+    """Transitions per training window: 1 is eq. 3's one-step fit; K > 1 fits the regression
+    term along the member's own K-step open-loop rollout on windows of real data (not in the
+    paper; see ``dexjax.dynamics.gan``). The planner rolls the model out ``planner.horizon``
+    steps; issue 7 found the one-step fit's drift over them large on the pointer."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -517,6 +522,11 @@ class Config:
             raise ValueError(f"replay.hvat_capacity ({r.hvat_capacity}) must be >= one HVAT round "
                              f"(train.plan_batch * planner.horizon = {t.plan_batch * p.horizon})")
 
+        _positive_int("dynamics.rollout_steps", d.rollout_steps)
+        if r.capacity < d.rollout_steps * t.num_envs:
+            raise ValueError(f"replay.capacity ({r.capacity}) must hold one window of every env: "
+                             f">= dynamics.rollout_steps * train.num_envs "
+                             f"({d.rollout_steps * t.num_envs})")
         if d.angle_prior and e.task != "pointer":
             raise ValueError("dynamics.angle_prior models the pointer's hinge and needs "
                              f"env.task='pointer', got env.task={e.task!r}")

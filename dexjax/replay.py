@@ -111,3 +111,30 @@ def sample_mixed(real_buffer: ReplayBuffer, hvat_buffer: ReplayBuffer | None, ke
         return real, None, jnp.zeros((), jnp.float32)
     hvat = sample(hvat_buffer, key_hvat, n_hvat)
     return real, hvat, (hvat_buffer.size > 0).astype(jnp.float32)
+
+
+def sample_sequences(buffer: ReplayBuffer, key: jax.Array, n: int, length: int,
+                     stride: int) -> tuple[Any, jax.Array]:
+    """``n`` windows of ``length`` consecutive transitions of one environment each.
+
+    Rows are written ``stride`` (= the number of vectorised envs) at a time, so row ``i + k
+    stride`` is the same environment ``k`` control steps after row ``i``. A window's start is
+    drawn uniformly from the filled slots; its later rows wrap around the ring.
+
+    Returns:
+      ``(rows, valid)``: ``rows`` a pytree of ``[n, length, ...]`` arrays and ``valid [n,
+      length]`` float32, 1.0 where the window is still one unbroken trajectory at that step:
+      ``valid[:, 0] = 1`` and ``valid[:, k] = valid[:, k-1] * (s[:, k] == next_s[:, k-1])``
+      bitwise. An episode end (auto-reset puts a fresh state in the next row while ``next_s``
+      keeps the final one), the ring's write seam and unwritten slots all break that equality,
+      so no index bookkeeping is needed. ``rows`` must have fields ``s`` and ``next_s``.
+    """
+    if length < 1 or stride < 1:
+        raise ValueError(f"sample_sequences needs length >= 1 and stride >= 1, got length="
+                         f"{length}, stride={stride}")
+    start = jax.random.randint(key, (n,), 0, jnp.maximum(buffer.size, 1))
+    idx = (start[:, None] + stride * jnp.arange(length)[None, :]) % buffer.capacity
+    rows = jax.tree_util.tree_map(lambda d: jnp.take(d, idx, axis=0), buffer.data)
+    joined = jnp.all(rows.s[:, 1:] == rows.next_s[:, :-1], axis=-1)
+    joined = jnp.concatenate([jnp.ones((n, 1), jnp.float32), joined.astype(jnp.float32)], 1)
+    return rows, jnp.cumprod(joined, axis=1)

@@ -12,7 +12,8 @@ from dexjax.dynamics.errors import (long_span_error, long_span_error_fn, long_sp
                                     short_span_errors)
 from dexjax.dynamics.gan import (DynamicsState, discriminator_loss, discriminator_objective,
                                  generator_loss, generator_objective, init, make_nets,
-                                 make_optimizers, trace_count, update)
+                                 make_optimizers, rollout_regression, trace_count,
+                                 update)
 from dexjax.dynamics.model import (DynamicsParams, Normalizer, confidence,
                                    confidence_from_uncertainty, decode_delta, encode_delta, fold,
                                    member_deltas, predict, predict_members, uncertainty)
@@ -23,6 +24,7 @@ __all__ = [
     "generator_loss", "generator_objective",
     "init", "long_span_error", "long_span_error_fn", "long_span_errors", "long_span_rollout",
     "make_nets", "make_optimizers", "member_deltas", "predict", "predict_members",
+    "rollout_regression",
     "short_span_error", "short_span_error_fn", "short_span_errors", "trace_count",
     "uncertainty", "update",
 ]

@@ -25,6 +25,16 @@ Losses (per ensemble member, on its own bootstrap minibatch):
   also sees the normalised ``(s_t, a_t)``.
 
 Generator and discriminator step simultaneously (both gradients at the pre-step parameters).
+
+Multi-step regression (``DynamicsConfig.rollout_steps = K > 1``, not in the paper): the batch
+holds windows of ``K`` consecutive real transitions (``replay.sample_sequences``) and the
+regression term of eq. 3 is averaged along the member's own open-loop rollout,
+``ŝ_0 = s_0``, ``ŝ_{k+1} = ŝ_k + Dyn(ŝ_k, a_k)``, the error at step ``k`` being
+``norm(s_{k+1} - ŝ_k) - Dyn_norm(ŝ_k, a_k)`` (so the error of ``ŝ_{k+1}`` in normalised-``Δs``
+units), differentiated through the whole rollout and masked where a window crosses an episode
+end. ``K = 1`` is eq. 3 exactly. The adversarial term, the discriminator, the normaliser and
+``u_ref`` use the windows' first transitions. The planner rolls the model out ``H`` steps
+open loop; a one-step fit leaves that drift untrained (issue 7's probe on the pointer).
 """
 
 from __future__ import annotations
@@ -150,27 +160,74 @@ def _disc_logit(disc_def: PolarNet, disc_p: Any, norm: Normalizer, s_next: Array
     return disc_def.apply(disc_p, x)[..., 0]
 
 
-def generator_loss(gen_p: Any, disc_p: Any, batch: tuple[Array, Array, Array], norm: Normalizer,
+def rollout_regression(gen_p: Any, norm: Normalizer, gen_def: PolarNet, s0: Array, a: Array,
+                       s1: Array, valid: Array,
+                       angle: tuple[int, int, int, float] | None = None) -> Array:
+    """Eq. 3's regression term along one member's open-loop rollout (module doc).
+
+    ``s0 [B, n]`` the windows' first states, ``a [B, K, m]`` their actions, ``s1 [B, K, n]``
+    the true next states, ``valid [B, K]`` the mask of ``replay.sample_sequences``. Returns
+    ``[]``: the mean over valid ``(b, k)`` of ``mean_n (norm(s1_k - ŝ_k) - Dyn_norm(ŝ_k,
+    a_k))² / (k + 1)²``, differentiable through ``ŝ``: the error of ``ŝ_{k+1}`` in
+    normalised-``Δs`` units per step of drift, so a rollout that drifts steadily weighs every
+    step alike (without the ``1/(k+1)²`` the last steps dominate, the more so in dimensions
+    whose ``Δs`` varies little, e.g. the angle-prior residual). With ``K = 1`` it is the
+    one-step term.
+    """
+
+    def step(s_hat, xs):
+        a_k, s1_k = xs
+        dn_pred = member_delta_norm(gen_def, gen_p, norm, s_hat, a_k)
+        dn_true = (encode_delta(angle, s_hat, s1_k) - norm.out_mean) / norm.out_std
+        err = jnp.mean((dn_true - dn_pred) ** 2, -1)
+        return decode_delta(angle, s_hat, dn_pred * norm.out_std + norm.out_mean), err
+
+    k = a.shape[1]
+    _, err = jax.lax.scan(step, s0, (jnp.swapaxes(a, 0, 1), jnp.swapaxes(s1, 0, 1)))
+    err = err / (jnp.arange(1.0, k + 1.0)[:, None] ** 2)  # per step of drift
+    w = valid.T  # [K, B]
+    return jnp.sum(jnp.where(w > 0, err, 0.0) * w) / jnp.maximum(jnp.sum(w), 1.0)
+
+
+def generator_loss(gen_p: Any, disc_p: Any, batch: tuple[Array, ...], norm: Normalizer,
                    gen_def: PolarNet, disc_def: PolarNet, cfg: DynamicsConfig,
                    angle: tuple[int, int, int, float] | None = None
                    ) -> tuple[Array, dict[str, Array]]:
-    """Eq. 3 for one member. ``batch = (s [B, n], a [B, m], s_next [B, n])``; ``angle`` is
+    """Eq. 3 for one member. ``batch = (s [B, n], a [B, m], s_next [B, n])``, or windows
+    ``(s [B, K, n], a [B, K, m], s_next [B, K, n], valid [B, K])`` for the multi-step
+    regression (``rollout_regression``; the adversarial term on the first step); ``angle`` is
     ``DynamicsParams.angle`` (targets and ``s_hat`` through ``encode_delta`` /
     ``decode_delta``).
 
-    Returns ``(loss, aux)``; ``aux["s_hat"]`` is ``ŝ_{t+1} [B, n]`` (for the discriminator).
+    Returns ``(loss, aux)``; ``aux["s_hat"]`` is ``ŝ_{t+1} [B, n]`` (for the discriminator);
+    ``aux["reg_loss"]`` the one-step regression term, ``aux["rollout_loss"]`` the multi-step
+    one (equal to it for one-step batches).
     """
-    s, a, s1 = batch
-    dn_pred = member_delta_norm(gen_def, gen_p, norm, s, a)
-    dn_true = jax.lax.stop_gradient((encode_delta(angle, s, s1) - norm.out_mean) / norm.out_std)
+    s, a, s1 = batch[:3]
+    windows = len(batch) == 4
+    if windows:
+        s, a, s1, valid = s[:, 0], a, s1, batch[3]
+        a0, s10 = a[:, 0], s1[:, 0]
+    else:
+        a0, s10 = a, s1
+    dn_pred = member_delta_norm(gen_def, gen_p, norm, s, a0)
+    dn_true = jax.lax.stop_gradient((encode_delta(angle, s, s10) - norm.out_mean) / norm.out_std)
     s_hat = decode_delta(angle, s, dn_pred * norm.out_std + norm.out_mean)
     if cfg.chi == 0.0:
         logit_fake = jnp.zeros(s.shape[0])
     else:
-        logit_fake = _disc_logit(disc_def, disc_p, norm, s_hat, s, a,
+        logit_fake = _disc_logit(disc_def, disc_p, norm, s_hat, s, a0,
                                  cfg.conditional_discriminator)
-    loss = generator_objective(logit_fake, dn_pred, dn_true, cfg.chi)
-    aux = {"reg_loss": jnp.mean((dn_true - dn_pred) ** 2), "s_hat": s_hat}
+    reg = jnp.mean((dn_true - dn_pred) ** 2)
+    if windows:
+        rollout = rollout_regression(gen_p, norm, gen_def, s, a, s1, valid, angle)
+        # eq. 3 with the rollout term in place of the one-step one
+        loss = generator_objective(logit_fake, dn_pred, dn_true, cfg.chi) + (
+            1.0 - cfg.chi) * (rollout - reg)
+    else:
+        rollout = reg
+        loss = generator_objective(logit_fake, dn_pred, dn_true, cfg.chi)
+    aux = {"reg_loss": reg, "rollout_loss": rollout, "s_hat": s_hat}
     return loss, aux
 
 
@@ -190,9 +247,10 @@ def discriminator_loss(disc_p: Any, s_hat: Array, batch: tuple[Array, Array, Arr
 # ------------------------------------------------------------------------------------ update
 
 
-def _member_step(state: DynamicsState, norm: Normalizer, data: tuple[Array, Array, Array],
+def _member_step(state: DynamicsState, norm: Normalizer, data: tuple[Array, ...],
                  gen_p, disc_p, gen_opt, disc_opt, key):
-    """One GAN step of one member on its own bootstrap resample of ``data``."""
+    """One GAN step of one member on its own bootstrap resample of ``data`` (rows or
+    windows, see ``generator_loss``)."""
     cfg = state.cfg
     gen_def, disc_def = state.params.gen_def, state.disc_def
     gen_tx, disc_tx = make_optimizers(cfg)
@@ -200,23 +258,29 @@ def _member_step(state: DynamicsState, norm: Normalizer, data: tuple[Array, Arra
     mb = tuple(x[idx] for x in data)
     (g_loss, g_aux), g_grad = jax.value_and_grad(generator_loss, has_aux=True)(
         gen_p, disc_p, mb, norm, gen_def, disc_def, cfg, state.params.angle)
+    first = tuple(x[:, 0] for x in mb[:3]) if len(mb) == 4 else mb
     (d_loss, d_aux), d_grad = jax.value_and_grad(discriminator_loss, has_aux=True)(
-        disc_p, g_aux["s_hat"], mb, norm, disc_def, cfg)
+        disc_p, g_aux["s_hat"], first, norm, disc_def, cfg)
     g_upd, gen_opt = gen_tx.update(g_grad, gen_opt, gen_p)
     d_upd, disc_opt = disc_tx.update(d_grad, disc_opt, disc_p)
-    metrics = {"gen_loss": g_loss, "reg_loss": g_aux["reg_loss"], "disc_loss": d_loss,
+    metrics = {"gen_loss": g_loss, "reg_loss": g_aux["reg_loss"],
+               "rollout_loss": g_aux["rollout_loss"], "disc_loss": d_loss,
                "d_real": d_aux["d_real"], "d_fake": d_aux["d_fake"]}
     return (optax.apply_updates(gen_p, g_upd), optax.apply_updates(disc_p, d_upd), gen_opt,
             disc_opt, metrics)
 
 
 @jax.jit
-def _update(state: DynamicsState, s: Array, a: Array, s1: Array, key: Array):
+def _update(state: DynamicsState, s: Array, a: Array, s1: Array, key: Array,
+            valid: Array | None = None):
     _TRACE_COUNT[0] += 1
     p = state.params
+    data = (s, a, s1) if valid is None else (s, a, s1, valid)
+    if valid is not None:  # windows: statistics and u_ref from the first transitions
+        s, a, s1 = s[:, 0], a[:, 0], s1[:, 0]
     norm = p.norm.update(jnp.concatenate([s, a], -1), encode_delta(p.angle, s, s1))
     keys = jax.random.split(key, state.cfg.ensemble_size)
-    step_fn = lambda *xs: _member_step(state, norm, (s, a, s1), *xs)  # noqa: E731
+    step_fn = lambda *xs: _member_step(state, norm, data, *xs)  # noqa: E731
     gen, disc, gen_opt, disc_opt, m = jax.vmap(step_fn)(p.gen, state.disc, state.gen_opt,
                                                        state.disc_opt, keys)
     params = p.replace(gen=gen, norm=norm)
@@ -231,7 +295,8 @@ def _update(state: DynamicsState, s: Array, a: Array, s1: Array, key: Array):
     return new, metrics
 
 
-def update(state: DynamicsState, batch: Any, key: Array) -> tuple[DynamicsState, dict]:
+def update(state: DynamicsState, batch: Any, key: Array,
+           valid: Array | None = None) -> tuple[DynamicsState, dict]:
     """One GAN step (generator AND discriminator) of every member, vmapped over members.
 
     Each member draws its own bootstrap resample (with replacement, ``cfg.batch_size`` rows) of
@@ -240,8 +305,23 @@ def update(state: DynamicsState, batch: Any, key: Array) -> tuple[DynamicsState,
     Jitted; only the fields ``s [B, n]``, ``action [B, m]``, ``next_s [B, n]`` of ``batch``
     (e.g. a ``Transition``) are read, so any container type reuses the same compilation.
 
+    With ``cfg.rollout_steps = K > 1`` the fields are windows ``[B, K, ...]`` and ``valid
+    [B, K]`` their mask (both from ``replay.sample_sequences``): the multi-step regression of
+    the module doc. ``ValueError`` if the shapes do not match ``K``.
+
     Returns:
-      ``(state, metrics)``; metrics (member means): gen_loss, reg_loss, disc_loss, d_real,
-      d_fake, uncertainty, u_ref.
+      ``(state, metrics)``; metrics (member means): gen_loss, reg_loss, rollout_loss,
+      disc_loss, d_real, d_fake, uncertainty, u_ref.
     """
-    return _update(state, batch.s, batch.action, batch.next_s, key)
+    k = state.cfg.rollout_steps
+    s, a, s1 = batch.s, batch.action, batch.next_s
+    if k == 1:
+        if valid is not None or s.ndim != 2:
+            raise ValueError("dynamics.update: rollout_steps=1 takes rows s [B, n] and no "
+                             f"valid mask, got s{tuple(s.shape)}, valid={valid is not None}")
+        return _update(state, s, a, s1, key)
+    if valid is None or s.ndim != 3 or s.shape[1] != k or valid.shape != s.shape[:2]:
+        raise ValueError(f"dynamics.update: rollout_steps={k} takes windows s [B, {k}, n] and "
+                         f"valid [B, {k}] (replay.sample_sequences), got s{tuple(s.shape)}, "
+                         f"valid {None if valid is None else tuple(valid.shape)}")
+    return _update(state, s, a, s1, key, valid)

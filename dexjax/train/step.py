@@ -342,8 +342,12 @@ def make(cfg: Config, env) -> tuple[Callable, Callable]:
 
         def one(d, k):
             k_s, k_u = jax.random.split(k)
-            batch = replay.sample(ss.real, k_s, cfg.dynamics.batch_size)
-            return dyn.update(d, batch, k_u)
+            if cfg.dynamics.rollout_steps == 1:
+                return dyn.update(d, replay.sample(ss.real, k_s, cfg.dynamics.batch_size), k_u)
+            # windows of one env's consecutive steps: its rows are N apart in the buffer
+            batch, valid = replay.sample_sequences(ss.real, k_s, cfg.dynamics.batch_size,
+                                                   cfg.dynamics.rollout_steps, N)
+            return dyn.update(d, batch, k_u, valid)
 
         d, metrics = jax.lax.scan(one, ss.dynamics,
                                   jax.random.split(k_round, t.model_updates_per_round))
