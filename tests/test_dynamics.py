@@ -400,3 +400,115 @@ def test_angle_prior_learns_the_hinge_better():
         from dexjax.config import Config
 
         Config().replace(**{"dynamics.angle_prior": True, "env.task": "reach"}).validate()
+
+
+def _hinge_windows(key, size, k):
+    """``size`` windows of ``k`` consecutive hinge_step transitions: ``(s, a, s1)`` each
+    ``[size, k, ...]``."""
+    b = hinge_batch(key, size)
+    acts = jax.random.uniform(jax.random.fold_in(key, 1), (size, k, M), minval=-1.0, maxval=1.0)
+
+    def roll(s, a):
+        s1 = jax.vmap(hinge_step)(s, a)
+        return s1, (s, s1)
+
+    _, (s, s1) = jax.lax.scan(roll, b.s, jnp.swapaxes(acts, 0, 1))
+    return jnp.swapaxes(s, 0, 1), acts, jnp.swapaxes(s1, 0, 1)
+
+
+@pytest.mark.parametrize("angle", [None, HINGE])
+def test_rollout_regression_equals_a_hand_rollout(angle):
+    # The multi-step term is, for every window, the member's own open-loop rollout
+    # ŝ_{k+1} = decode(ŝ_k, Dyn(ŝ_k, a_k)) scored per step of drift, (error / (k+1))², masked;
+    # its value AND its gradient (through ŝ, not only the last step) equal a plain Python
+    # loop's; a broken window's NaN target never leaks; K = 1 is eq. 3's one-step term.
+    K, B = 3, 16
+    s, a, s1 = _hinge_windows(jax.random.key(7), B, K)
+    valid = jnp.ones((B, K)).at[0, 2].set(0.0).at[1, 1:].set(0.0)
+    s1_bad = s1.at[0, 2].set(jnp.nan)  # garbage where a window is broken never leaks
+    state = dyn.init(jax.random.key(0), CFG, N, M, angle)
+    p = state.params
+    norm = p.norm.update(jnp.concatenate([s[:, 0], a[:, 0]], -1),
+                         dyn.encode_delta(angle, s[:, 0], s1[:, 0]))
+    gen0 = jax.tree.map(lambda x: x[0], p.gen)
+
+    def hand(g):
+        total, count, s_hat = 0.0, 0.0, s[:, 0]
+        for k in range(K):
+            dn = p.gen_def.apply(g, (jnp.concatenate([s_hat, a[:, k]], -1) - norm.in_mean)
+                                 / norm.in_std)
+            target = (dyn.encode_delta(angle, s_hat, s1[:, k]) - norm.out_mean) / norm.out_std
+            err = jnp.mean((target - dn) ** 2, -1) / (k + 1) ** 2
+            total += jnp.sum(jnp.where(valid[:, k] > 0, err, 0.0))
+            count += jnp.sum(valid[:, k])
+            s_hat = dyn.decode_delta(angle, s_hat, dn * norm.out_std + norm.out_mean)
+        return total / count
+
+    ours = lambda g: gan.rollout_regression(g, norm, p.gen_def, s[:, 0], a,  # noqa: E731
+                                            s1_bad, valid, angle)
+    v, g = jax.value_and_grad(ours)(gen0)
+    v_hand, g_hand = jax.value_and_grad(hand)(gen0)
+    assert np.isfinite(float(v)) and all(np.isfinite(x).all() for x in jax.tree.leaves(g))
+    np.testing.assert_allclose(v, v_hand, rtol=1e-5)
+    for x, y in zip(jax.tree.leaves(g), jax.tree.leaves(g_hand)):
+        np.testing.assert_allclose(x, y, rtol=2e-4, atol=1e-7)
+    # Cutting the gradient through ŝ changes it: the term trains the drift, not only steps.
+    def detached(g_):
+        def step(s_hat, xs):
+            ak, s1k = xs
+            s_hat = jax.lax.stop_gradient(s_hat)
+            dn = p.gen_def.apply(g_, (jnp.concatenate([s_hat, ak], -1) - norm.in_mean)
+                                 / norm.in_std)
+            t = (dyn.encode_delta(angle, s_hat, s1k) - norm.out_mean) / norm.out_std
+            return dyn.decode_delta(angle, s_hat, dn * norm.out_std + norm.out_mean), (t - dn)
+        _, e = jax.lax.scan(step, s[:, 0], (jnp.swapaxes(a, 0, 1), jnp.swapaxes(s1, 0, 1)))
+        e = jnp.mean(e ** 2, -1) / (jnp.arange(1.0, K + 1)[:, None] ** 2)
+        return jnp.sum(jnp.where(valid.T > 0, e, 0.0)) / jnp.sum(valid)
+    g_det = jax.grad(detached)(gen0)
+    assert max(float(jnp.max(jnp.abs(x - y))) for x, y in
+               zip(jax.tree.leaves(g), jax.tree.leaves(g_det))) > 1e-4
+    # K = 1 windows: the one-step loss exactly (value, with the adversarial term, chi = 0.4)
+    disc0 = jax.tree.map(lambda x: x[0], state.disc)
+    one = gan.generator_loss(gen0, disc0, (s[:, 0], a[:, 0], s1[:, 0]), norm, p.gen_def,
+                             state.disc_def, CFG, angle)
+    win = gan.generator_loss(gen0, disc0, (s[:, :1], a[:, :1], s1[:, :1], jnp.ones((B, 1))),
+                             norm, p.gen_def, state.disc_def, CFG, angle)
+    np.testing.assert_allclose(win[0], one[0], rtol=1e-6)
+    np.testing.assert_allclose(win[1]["rollout_loss"], one[1]["reg_loss"], rtol=1e-6)
+    np.testing.assert_array_equal(win[1]["s_hat"], one[1]["s_hat"])
+
+
+def test_rollout_update_takes_windows_and_rejects_rows():
+    # rollout_steps = K: update trains on [B, K] windows (finite metrics, the parameters move,
+    # deterministic) and names the mismatch when given rows, or a one-step model windows.
+    K, B = 3, 64
+    s, a, s1 = _hinge_windows(jax.random.key(8), B, K)
+    z = jnp.zeros((B, K))
+    win = Transition(obs=s, action=a, reward=z, next_obs=s, terminated=z, truncated=z, s=s,
+                     next_s=s1, goal=z, conf=z)
+    cfg = dataclasses.replace(CFG, rollout_steps=K)
+    state = dyn.init(jax.random.key(0), cfg, N, M, HINGE)
+    new, m = dyn.update(state, win, jax.random.key(1), jnp.ones((B, K)))
+    again, _ = dyn.update(state, win, jax.random.key(1), jnp.ones((B, K)))
+    assert all(np.isfinite(float(v)) for v in m.values())
+    assert float(m["rollout_loss"]) != float(m["reg_loss"])
+    for x, y in zip(jax.tree.leaves(new), jax.tree.leaves(again)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert not np.array_equal(np.asarray(jax.tree.leaves(new.params.gen)[0]),
+                              np.asarray(jax.tree.leaves(state.params.gen)[0]))
+    rows = jax.tree.map(lambda x: x[:, 0], win)
+    with pytest.raises(ValueError, match=r"rollout_steps=3 takes windows s \[B, 3, n\]"):
+        dyn.update(state, rows, jax.random.key(1))
+    with pytest.raises(ValueError, match="rollout_steps=3"):
+        dyn.update(state, win, jax.random.key(1))  # no mask
+    one = dyn.init(jax.random.key(0), CFG, N, M)
+    with pytest.raises(ValueError, match="rollout_steps=1 takes rows"):
+        dyn.update(one, win, jax.random.key(1), jnp.ones((B, K)))
+    from dexjax.config import Config
+
+    with pytest.raises(ValueError, match="dynamics.rollout_steps"):
+        Config().replace(**{"dynamics.rollout_steps": 0}).validate()
+    with pytest.raises(ValueError, match="one window of every env"):
+        Config().replace(**{"dynamics.rollout_steps": 10, "train.num_envs": 64,
+                            "replay.capacity": 512, "sac.batch_size": 256,
+                            "dynamics.batch_size": 256}).validate()

@@ -80,3 +80,40 @@ def test_jit_no_retrace():
         buf, _ = f(buf, _rows(1 + 3 * i, 3), jax.random.PRNGKey(i))
     assert len(traces) == 1
     assert int(buf.size) == 8 and int(buf.insert_index) == 9 % 8
+
+
+def test_sample_sequences_windows_and_mask():
+    # Two envs written together (stride 2) for t = 0..6 into 12 slots, so t = 6 overwrites
+    # t = 0; env 0 ends its episode at t = 2 (auto-reset: next row starts a new episode, s =
+    # 500 + t). A window is valid up to step k iff its rows are one env's consecutive steps of
+    # one episode: the oracle reads (env, episode, t) off the row ids, not the s == next_s test.
+    def s_of(e, t):
+        return 100.0 * e + t if (e == 1 or t <= 2) else 500.0 + t
+
+    ident = {}
+    buf = replay.init(12, _example())
+    for t in range(7):
+        s = jnp.array([[s_of(0, t)], [s_of(1, t)]])
+        nxt = jnp.array([[s_of(0, t) + 1.0], [s_of(1, t) + 1.0]])  # final state when t == 2
+        for e in range(2):
+            ident[float(s[e, 0])] = (e, 0 if e == 1 or t <= 2 else 1, t)
+        buf = replay.add(buf, _rows(0, 2).replace(s=s, next_s=nxt))
+    rows, valid = jax.jit(replay.sample_sequences, static_argnums=(2, 3, 4))(
+        buf, jax.random.key(0), 400, 3, 2)
+    assert rows.s.shape == (400, 3, 1) and rows.action.shape == (400, 3, 1)
+    assert valid.shape == (400, 3) and valid.dtype == jnp.float32
+    starts = set()
+    for s_w, v in zip(np.asarray(rows.s[..., 0]), np.asarray(valid)):
+        starts.add(s_w[0])
+        ids = [ident[x] for x in s_w]
+        want = [1.0]
+        for k in range(1, 3):
+            same = ids[k][:2] == ids[k - 1][:2] and ids[k][2] == ids[k - 1][2] + 1
+            want.append(want[-1] * float(same))
+        np.testing.assert_array_equal(v, want, err_msg=str(ids))
+    assert len(starts) == 12  # every filled slot starts some window
+    # at the seam (t = 6 then the oldest surviving row, t = 1) and after env 0's episode end
+    # the windows break; env 1 runs unbroken from t = 1 to t = 6
+    assert 0.0 < float(valid[:, 2].mean()) < 1.0
+    with pytest.raises(ValueError, match="length >= 1"):
+        replay.sample_sequences(buf, jax.random.key(0), 4, 0, 2)

@@ -311,6 +311,24 @@ def test_hvat_diagnostics_leave_training_unchanged(built):
     assert red["hvat_diag/one_step_error"] > 0 and red["hvat_diag/one_step_error_real"] > 0
 
 
+def test_rollout_steps_trains_the_model_on_windows():
+    # dynamics.rollout_steps = 3: the model round draws windows of one env's consecutive steps
+    # (rows num_envs apart) and fits the multi-step term; the step runs, plans, and its model
+    # metrics are finite, with the rollout term distinct from the one-step one.
+    cfg = tiny(**{"dynamics.rollout_steps": 3, "dynamics.chi": 0.0})
+    b = train_loop._build(cfg)
+    from dexjax.train import sharding
+
+    s = sharding.init_sharded(b.init, jax.random.PRNGKey(0), b.shardings)
+    for _ in range(3):
+        s, m = _chunk(s, b.train_step, 8)
+    red = train_loop.reduce_chunk(m)
+    assert float(np.asarray(m["hvat/rounds"]).sum()) > 0
+    assert np.isfinite(red["dynamics/rollout_loss"]) and np.isfinite(red["dynamics/reg_loss"])
+    assert red["dynamics/rollout_loss"] != red["dynamics/reg_loss"]
+    assert int(np.asarray(s.seeds.dynamics.step).min()) > 0
+
+
 def test_per_seed_squeeze_equals_vmap():
     # One seed runs unbatched (no size-1 batch axis); it must equal the vmap it replaces.
     def fn(tree, scale):

@@ -183,6 +183,9 @@ def rollout_regression(gen_p: Any, norm: Normalizer, gen_def: PolarNet, s0: Arra
         return decode_delta(angle, s_hat, dn_pred * norm.out_std + norm.out_mean), err
 
     k = a.shape[1]
+    # A broken window's later rows belong to another episode (or are unwritten): masked out,
+    # and replaced by a finite state first, so not even a NaN there reaches the gradient.
+    s1 = jnp.where(valid[..., None] > 0, s1, s0[:, None])
     _, err = jax.lax.scan(step, s0, (jnp.swapaxes(a, 0, 1), jnp.swapaxes(s1, 0, 1)))
     err = err / (jnp.arange(1.0, k + 1.0)[:, None] ** 2)  # per step of drift
     w = valid.T  # [K, B]
