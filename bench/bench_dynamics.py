@@ -7,6 +7,8 @@ Rows (default Table 2 sizes, state 24 / action 6, batch 256, updates fused in a 
   the no-GAN ablation: generator loss without the discriminator; the discriminator still
   trains), and against the same GAN step with the ES members stepped one after another
   (unrolled, no vmap).
+* the multi-step regression (``rollout_steps = 5``, χ = 0.4, windows of 5 transitions: the
+  generator's forward and backward pass along a 5-step rollout) against the one-step update.
 """
 
 from __future__ import annotations
@@ -60,9 +62,21 @@ def _scanned(update_fn, length):
     return run
 
 
+def _windows(key, size, k):
+    """``size`` windows of ``k`` transitions of the bench's system, every step valid."""
+    rows = _batch(key, size * k)
+    return jax.tree.map(lambda x: x.reshape((size, k) + x.shape[1:]), rows)
+
+
 def _time(cfg, update_fn, length, repeats):
     state = dyn.init(jax.random.key(0), cfg, STATE, ACTION)
-    batch = _batch(jax.random.key(1), BATCH)
+    k = cfg.rollout_steps
+    if k == 1:
+        batch = _batch(jax.random.key(1), BATCH)
+    else:
+        batch = _windows(jax.random.key(1), BATCH, k)
+        valid = jnp.ones((BATCH, k))
+        update_fn = lambda st, b, key, f=update_fn: f(st, b, key, valid)  # noqa: E731
     f = _scanned(update_fn, length)
     t = time_fn(lambda: f(state, batch, jax.random.key(2)), warmup=1, repeats=repeats)
     return t["median_s"], length / t["median_s"]
@@ -75,7 +89,10 @@ def run(quick: bool) -> list[dict]:
     med, thr = _time(cfg, dyn.update, length, repeats)
     _, thr_reg = _time(dataclasses.replace(cfg, chi=0.0), dyn.update, length, repeats)
     _, thr_seq = _time(cfg, _unvmapped_update, length, repeats)
+    med_k, thr_k = _time(dataclasses.replace(cfg, rollout_steps=5), dyn.update, length, repeats)
     return [
+        row("dynamics.update rollout_steps=5", size, med_k / length, thr_k, "updates/s",
+            peer="one-step dynamics.update", peer_throughput=thr, scan_length=length),
         row("dynamics.update GAN (vmap ES)", size, med / length, thr, "updates/s",
             peer="chi=0 regression-only update", peer_throughput=thr_reg, scan_length=length),
         row("dynamics.update GAN (vmap ES)", size, med / length, thr, "updates/s",
