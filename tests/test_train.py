@@ -283,6 +283,28 @@ def test_hvat_diagnostics_by_block_and_pointer_angle():
     np.testing.assert_allclose(m["hvat_diag/relative_error_pointer"], wrong / moved, rtol=1e-3)
     # the real sample's error is the untrained model's own, so only its finiteness is checked
     assert np.isfinite(m["hvat_diag/relative_error_pointer_real"])
+    # Real windows (here the simulator's own plans as logged trajectories, the second one
+    # broken at its last step): the model's open-loop gap at H on the unbroken ones only.
+    rows = Transition(obs=None, action=U, reward=None, next_obs=None, terminated=None,
+                      truncated=None, s=X[:, :-1], next_s=X[:, 1:], goal=None, conf=None)
+    valid = jnp.ones((B, H)).at[1, H - 1].set(0.0)
+    m = jax.jit(lambda X: step_lib.hvat_diagnostics(env, dstate.params, X, U, goals,
+                                                    jnp.ones(B * H), real, (rows, valid)))(X)
+    ends = []
+    for b in (0, 2):
+        x = X[b, 0]
+        for k in range(H):
+            x = dexjax.dynamics.predict(dstate.params, x, U[b, k])
+        ends.append(x)
+    ends = jnp.stack(ends)
+    true_end = X[jnp.array([0, 2]), H]
+    np.testing.assert_allclose(m["hvat_diag/drift_final_real"],
+                               float(jnp.abs(ends - true_end).mean()), rtol=1e-4)
+    np.testing.assert_allclose(m["hvat_diag/real_windows_used"], 2 / 3, rtol=1e-6)
+    th_m, th_t = jnp.arctan2(ends[:, 1], ends[:, 0]), jnp.arctan2(true_end[:, 1], true_end[:, 0])
+    np.testing.assert_allclose(m["hvat_diag/pointer_angle_drift_final_real"],
+                               float(jnp.abs(jnp.angle(jnp.exp(1j * (th_m - th_t)))).mean()),
+                               rtol=1e-3)
 
 
 @pytest.mark.slow  # a second compile of the whole HVAT step with the simulator inside (~200 s)
@@ -304,7 +326,7 @@ def test_hvat_diagnostics_leave_training_unchanged(built):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     diag = {k: v for k, v in m_d.items() if k.startswith("hvat_diag/")}
     blocks = b_d.eval_env.state_blocks  # reach: 5 blocks, a planned and a real error each
-    assert len(diag) == 12 + 2 * len(blocks) and not any(k.startswith("hvat_diag/") for k in m)
+    assert len(diag) == 14 + 2 * len(blocks) and not any(k.startswith("hvat_diag/") for k in m)
     red = train_loop.reduce_chunk(m_d)
     assert float(np.asarray(m_d["hvat/rounds"]).sum()) > 0
     assert all(np.isfinite(red[k]) for k in diag)

@@ -156,7 +156,8 @@ def _corr(x: jax.Array, y: jax.Array, w: jax.Array) -> jax.Array:
 
 
 def hvat_diagnostics(env, params: Any, X: jax.Array, U: jax.Array, goals: jax.Array,
-                     conf: jax.Array, real: Transition) -> dict:
+                     conf: jax.Array, real: Transition,
+                     real_windows: tuple[Transition, jax.Array] | None = None) -> dict:
     """One HVAT round measured against the simulator (``TrainConfig.hvat_diagnostics``).
 
     Args:
@@ -165,6 +166,10 @@ def hvat_diagnostics(env, params: Any, X: jax.Array, U: jax.Array, goals: jax.Ar
       X: ``[B, H+1, n]`` the plan rolled out in the model; U: ``[B, H, m]`` its actions.
       goals: ``[B, g]``. conf: ``[B*H]`` the confidence stored with each planned transition.
       real: real transitions ``[R, ...]`` from the replay buffer (reference error).
+      real_windows: optional ``(rows [W, H, ...], valid [W, H])`` from
+        ``replay.sample_sequences``: real trajectories of the plan's length, on which the model
+        is rolled out open loop along the logged actions (the drift the plans would have on
+        real data).
 
     Returns scalars (state errors are mean |.| over the ``n`` state dimensions):
       ``one_step_error``: model ``s'`` against the simulator's ``s'`` from the same planned
@@ -187,7 +192,11 @@ def hvat_diagnostics(env, params: Any, X: jax.Array, U: jax.Array, goals: jax.Ar
       with a pointer also ``pointer_angle_error`` (mean wrapped angle, rad, between model and
       simulator ``s'``), ``pointer_angle_change`` (the simulator's own mean |change| of the
       angle a step, its scale) and ``pointer_angle_drift_final`` (the open-loop angle gap at
-      ``H``). Non-finite planned transitions are left out. The simulator's
+      ``H``). With ``real_windows``: ``drift_final_real`` (and on pointer
+      ``pointer_angle_drift_final_real``), the open-loop gap at ``H`` on the unbroken real
+      windows, and ``real_windows_used``, their share (0 and 0 when none is unbroken); beside
+      ``drift_final`` it separates a model that cannot predict ``H`` steps of real motion
+      from plans that exploit it. Non-finite planned transitions are left out. The simulator's
       step from a model state starts its contact solver cold (``HandEnv.true_model_step``),
       so the reference itself can differ from a real step by the solver's residual.
     """
@@ -229,11 +238,26 @@ def hvat_diagnostics(env, params: Any, X: jax.Array, U: jax.Array, goals: jax.Ar
         by_block[f"hvat_diag/relative_error_{name}"] = e / jnp.maximum(moved, 1e-12)
         by_block[f"hvat_diag/relative_error_{name}_real"] = real_err[:, sl].sum() / jnp.maximum(
             jnp.abs(real.next_s - real.s)[:, sl].sum(), 1e-12)
-    if "pointer" in getattr(env, "state_blocks", {}):
+    gap = lambda x, y: jnp.abs(jnp.arctan2(  # noqa: E731  wrapped angle between (cos, sin)
+        x[..., 1] * y[..., 0] - x[..., 0] * y[..., 1],
+        x[..., 0] * y[..., 0] + x[..., 1] * y[..., 1]))
+    has_pointer = "pointer" in getattr(env, "state_blocks", {})
+    if real_windows is not None:
+        rows, valid = real_windows
+        model_end = jax.vmap(lambda x0, u: planner.rollout(dyn.predict, params, x0, u)[-1])(
+            rows.s[:, 0], rows.action)
+        real_end = rows.next_s[:, -1]
+        whole = (valid[:, -1] > 0) & jnp.isfinite(model_end).all(-1)
+        n_whole = jnp.maximum(whole.sum(), 1)
+        by_block["hvat_diag/drift_final_real"] = jnp.where(
+            whole, jnp.mean(jnp.abs(model_end - real_end), -1), 0.0).sum() / n_whole
+        by_block["hvat_diag/real_windows_used"] = whole.mean()
+        if has_pointer:
+            sl = env.state_blocks["pointer"]
+            by_block["hvat_diag/pointer_angle_drift_final_real"] = jnp.where(
+                whole, gap(model_end[:, sl], real_end[:, sl]), 0.0).sum() / n_whole
+    if has_pointer:
         sl = env.state_blocks["pointer"]
-        gap = lambda x, y: jnp.abs(jnp.arctan2(  # noqa: E731  wrapped angle between (cos, sin)
-            x[..., 1] * y[..., 0] - x[..., 0] * y[..., 1],
-            x[..., 0] * y[..., 0] + x[..., 1] * y[..., 1]))
         by_block["hvat_diag/pointer_angle_error"] = clean(
             gap(s_model[:, sl], s_true[:, sl])).sum() / n_ok
         by_block["hvat_diag/pointer_angle_change"] = clean(
@@ -396,7 +420,8 @@ def make(cfg: Config, env) -> tuple[Callable, Callable]:
         if diagnose:
             # Its own key stream (folded off the round's), so training is unchanged.
             ref = replay.sample(ss.real, jax.random.fold_in(k_start, 1), B * H)
-            metrics.update(hvat_diagnostics(env, params, X, U, goals, tr.conf, ref))
+            windows = replay.sample_sequences(ss.real, jax.random.fold_in(k_start, 2), B, H, N)
+            metrics.update(hvat_diagnostics(env, params, X, U, goals, tr.conf, ref, windows))
         return ss.replace(hvat=replay.add(ss.hvat, tr), key=key), metrics
 
     # ------------------------------------------------------------------ the step
