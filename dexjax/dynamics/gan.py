@@ -208,11 +208,8 @@ def generator_loss(gen_p: Any, disc_p: Any, batch: tuple[Array, ...], norm: Norm
     """
     s, a, s1 = batch[:3]
     windows = len(batch) == 4
-    if windows:
-        s, a, s1, valid = s[:, 0], a, s1, batch[3]
-        a0, s10 = a[:, 0], s1[:, 0]
-    else:
-        a0, s10 = a, s1
+    # the first transition of each window (the rows themselves for one-step batches)
+    s, a0, s10 = (s[:, 0], a[:, 0], s1[:, 0]) if windows else (s, a, s1)
     dn_pred = member_delta_norm(gen_def, gen_p, norm, s, a0)
     dn_true = jax.lax.stop_gradient((encode_delta(angle, s, s10) - norm.out_mean) / norm.out_std)
     s_hat = decode_delta(angle, s, dn_pred * norm.out_std + norm.out_mean)
@@ -223,7 +220,7 @@ def generator_loss(gen_p: Any, disc_p: Any, batch: tuple[Array, ...], norm: Norm
                                  cfg.conditional_discriminator)
     reg = jnp.mean((dn_true - dn_pred) ** 2)
     if windows:
-        rollout = rollout_regression(gen_p, norm, gen_def, s, a, s1, valid, angle)
+        rollout = rollout_regression(gen_p, norm, gen_def, s, a, s1, batch[3], angle)
         # eq. 3 with the rollout term in place of the one-step one
         loss = generator_objective(logit_fake, dn_pred, dn_true, cfg.chi) + (
             1.0 - cfg.chi) * (rollout - reg)
