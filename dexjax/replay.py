@@ -135,6 +135,13 @@ def sample_sequences(buffer: ReplayBuffer, key: jax.Array, n: int, length: int,
     start = jax.random.randint(key, (n,), 0, jnp.maximum(buffer.size, 1))
     idx = (start[:, None] + stride * jnp.arange(length)[None, :]) % buffer.capacity
     rows = jax.tree_util.tree_map(lambda d: jnp.take(d, idx, axis=0), buffer.data)
-    joined = jnp.all(rows.s[:, 1:] == rows.next_s[:, :-1], axis=-1)
-    joined = jnp.concatenate([jnp.ones((n, 1), jnp.float32), joined.astype(jnp.float32)], 1)
-    return rows, jnp.cumprod(joined, axis=1)
+    return rows, window_mask(rows.s, rows.next_s)
+
+
+def window_mask(s: jax.Array, next_s: jax.Array) -> jax.Array:
+    """``valid [W, L]`` float32 of windows ``s, next_s [W, L, n]``: 1.0 while the window is
+    one unbroken trajectory, ``valid[:, k] = valid[:, k-1] * (s[:, k] == next_s[:, k-1])``
+    bitwise, ``valid[:, 0] = 1`` (see ``sample_sequences``)."""
+    joined = jnp.all(s[:, 1:] == next_s[:, :-1], axis=-1).astype(jnp.float32)
+    ones = jnp.ones(s.shape[:1] + (1,), jnp.float32)
+    return jnp.cumprod(jnp.concatenate([ones, joined], 1), axis=1)

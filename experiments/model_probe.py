@@ -18,12 +18,24 @@ a step) and where it is at rest. Models compared (every one an ensemble of
 - ``fresh_h256``: the same at the paper's width (hidden 256);
 - ``fresh_angle`` / ``fresh_angle_chi0`` (pointer only): ``fresh`` / ``fresh_chi0`` with the
   pointer's kinematic prior (``dynamics.angle_prior``, ``dexjax.dynamics.encode_delta``);
+- ``fresh_angle_chi0_h128`` / ``fresh_angle_chi0_h256``: ``fresh_angle_chi0`` 2x / 4x wider
+  (does model capacity close the pointer's gap?);
+- ``fresh_angle_chi0_r5`` / ``fresh_angle_chi0_h256_r5``: the same trained on 5-step
+  windows of the training rows (``dynamics.rollout_steps = 5``, the multi-step regression);
 - ``const_velocity`` (pointer only, no learning): the hand blocks unchanged and the pointer
   turned by its own velocity, ``θ' = θ + θ̇ ctrl_dt``, ``θ̇' = θ̇`` (how predictable the
-  pointer is from the state alone).
+  pointer is from the state alone); ``no_change`` (drift table only): ``s`` kept.
 
-Writes ``probe.csv`` (seed, model, subset, block, relative error) and ``probe.md`` (seed
-medians) under ``--out``. Usage::
+Besides the one-step errors, every model is rolled out open loop along the logged actions
+of the held-out windows of ``--horizon`` (default the planner's ``H``) consecutive control
+steps of one env (unbroken: no episode end inside), and its gap to the real end state is
+reported: the mean |.| over the state dimensions and, with a pointer, the wrapped angle
+(rad): the drift an HVAT plan of that length carries on real data (the same quantity as the
+train step's ``hvat_diag/pointer_angle_drift_final_real``, here for any model on fixed data).
+
+Writes ``probe.csv`` (seed, model, subset, block, relative error), ``drift.csv`` (seed,
+model, horizon, windows, state gap, pointer angle gap) and ``probe.md`` (seed medians) under
+``--out``. Usage::
 
     python -m experiments model_probe --run RUN_DIR [--seeds 3] [--updates 5000] --out DIR
 """
@@ -33,6 +45,7 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import functools
 import json
 import time
 from pathlib import Path
@@ -41,8 +54,21 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-MODELS = ("checkpoint", "continued", "fresh", "fresh_chi0", "fresh_h256", "fresh_angle",
-          "fresh_angle_chi0", "const_velocity")
+# Fresh models: name -> (DynamicsConfig overrides, pointer angle prior, training key name).
+FRESH = {
+    "fresh": ({}, False, "fresh"),
+    "fresh_chi0": ({"chi": 0.0}, False, "chi0"),
+    "fresh_h256": ({"hidden_size": 256}, False, "h256"),
+    "fresh_angle": ({}, True, "fresh"),
+    "fresh_angle_chi0": ({"chi": 0.0}, True, "chi0"),
+    "fresh_angle_chi0_h128": ({"chi": 0.0, "hidden_size": 128}, True, "chi0"),
+    "fresh_angle_chi0_h256": ({"chi": 0.0, "hidden_size": 256}, True, "chi0"),
+    "fresh_angle_chi0_r5": ({"chi": 0.0, "rollout_steps": 5}, True, "chi0"),
+    "fresh_angle_chi0_h256_r5": ({"chi": 0.0, "hidden_size": 256, "rollout_steps": 5}, True,
+                                 "chi0"),
+}
+POINTER_ONLY = ("const_velocity",) + tuple(k for k, v in FRESH.items() if v[1])
+MODELS = ("checkpoint", "continued") + tuple(FRESH) + ("const_velocity",)
 
 
 def parse(argv=None):
@@ -52,6 +78,8 @@ def parse(argv=None):
     p.add_argument("--updates", type=int, default=5000, help="updates of the trained models")
     p.add_argument("--holdout", type=float, default=0.2, help="newest fraction held out")
     p.add_argument("--moving", type=float, default=1e-3, help="rad a step: the pointer turns")
+    p.add_argument("--horizon", type=int, default=0,
+                   help="open-loop drift windows, control steps (0: the run's planner.horizon)")
     p.add_argument("--models", default=",".join(MODELS))
     p.add_argument("--out", required=True)
     a = p.parse_args(argv)
@@ -61,8 +89,8 @@ def parse(argv=None):
         p.error(f"unknown --models {bad}; choose from {list(MODELS)}")
     if not 0.0 < a.holdout < 1.0:
         p.error(f"--holdout must be in (0, 1), got {a.holdout}")
-    if a.seeds < 1 or a.updates < 0:
-        p.error("--seeds must be >= 1 and --updates >= 0")
+    if a.seeds < 1 or a.updates < 0 or a.horizon < 0:
+        p.error("--seeds must be >= 1, --updates >= 0 and --horizon >= 0")
     return a
 
 
@@ -93,14 +121,55 @@ def relative_errors(pred: jax.Array, s: jax.Array, s1: jax.Array, blocks: dict,
     return out
 
 
-def train_model(state, s, a, s1, updates: int, batch_size: int, key: jax.Array):
-    """``updates`` ensemble updates (``dexjax.dynamics.update``) on batches drawn from the
-    rows ``s, a, s1 [R, ...]``; returns the new ``DynamicsState``."""
+def window_slots(order: np.ndarray, stride: int, length: int) -> np.ndarray:
+    """``[W, length]`` buffer slots of every window of ``length`` consecutive control steps of
+    one env inside ``order`` (slots, oldest first, written ``stride`` = ``num_envs`` rows a
+    step): window ``j`` is ``order[j + k stride]``, ``k < length``. Whether a window is one
+    unbroken trajectory is ``dexjax.replay.window_mask``'s business."""
+    w = len(order) - stride * (length - 1)
+    if w <= 0:
+        return np.zeros((0, length), np.int64)
+    return order[np.arange(w)[:, None] + stride * np.arange(length)[None, :]]
+
+
+def angle_gap(x: jax.Array, y: jax.Array, sl: slice) -> jax.Array:
+    """``[...]`` wrapped |angle| (rad) between the pointers of states ``x, y [..., n]``."""
+    d = pointer_angle(x, sl) - pointer_angle(y, sl)
+    return jnp.abs(jnp.arctan2(jnp.sin(d), jnp.cos(d)))
+
+
+def open_loop_end(step, s0: jax.Array, a: jax.Array) -> jax.Array:
+    """``[W, n]``: ``step(x, u) -> x'`` iterated from ``s0 [W, n]`` along ``a [W, H, m]``."""
+    def one(x0, u):
+        return jax.lax.scan(lambda x, uk: (step(x, uk), None), x0, u)[0]
+
+    return jax.jit(jax.vmap(one))(s0, a)
+
+
+def drift_row(end: jax.Array, real_end: jax.Array, blocks: dict) -> dict[str, float]:
+    """The gaps of open-loop ends ``end`` to the real ``real_end [W, n]``: mean |.| over the
+    state and, with a pointer, the mean wrapped angle; non-finite ends are left out."""
+    ok = jnp.isfinite(end).all(-1)
+    n_ok = jnp.maximum(ok.sum(), 1)
+    gap = jnp.where(ok, jnp.mean(jnp.abs(jnp.where(ok[:, None], end, 0.0) - real_end), -1), 0.0)
+    row = {"finite": float(ok.mean()), "state_gap": float(gap.sum() / n_ok)}
+    if "pointer" in blocks:
+        ang = angle_gap(jnp.where(ok[:, None], end, real_end), real_end, blocks["pointer"])
+        row["pointer_angle_gap"] = float(jnp.where(ok, ang, 0.0).sum() / n_ok)
+    return row
+
+
+def train_model(state, data: tuple, updates: int, batch_size: int, key: jax.Array,
+                valid: jax.Array | None = None):
+    """``updates`` ensemble updates (``dexjax.dynamics.update``) on batches drawn from
+    ``data = (s, a, s1)``: rows ``[R, ...]``, or with ``valid [R, K]`` windows ``[R, K, ...]``
+    for ``rollout_steps = K``; returns the new ``DynamicsState``."""
     from dexjax import dynamics as dyn
     from dexjax.types import Transition
 
     if updates == 0:
         return state
+    s, a, s1 = data
 
     @jax.jit
     def run(state, key):
@@ -110,7 +179,7 @@ def train_model(state, s, a, s1, updates: int, batch_size: int, key: jax.Array):
             batch = Transition(obs=None, action=a[idx], reward=None, next_obs=None,
                                terminated=None, truncated=None, s=s[idx], next_s=s1[idx],
                                goal=None, conf=None)
-            st, _ = dyn.update(st, batch, k_u)
+            st, _ = dyn.update(st, batch, k_u, None if valid is None else valid[idx])
             return st, None
 
         return jax.lax.scan(one, state, jax.random.split(key, updates))[0]
@@ -132,9 +201,10 @@ def load_run(run: Path):
     return cfg, built.eval_env, state
 
 
-def probe_seed(cfg, env, seed_state, args, key: jax.Array) -> list[dict]:
-    """The rows of ``probe.csv`` for one seed's ``SeedState``."""
+def probe_seed(cfg, env, seed_state, args, key: jax.Array) -> tuple[list[dict], list[dict]]:
+    """The rows of ``probe.csv`` and of ``drift.csv`` for one seed's ``SeedState``."""
     from dexjax import dynamics as dyn
+    from dexjax import replay
     from dexjax.envs import hand as H
 
     real = seed_state.real
@@ -149,44 +219,53 @@ def probe_seed(cfg, env, seed_state, args, key: jax.Array) -> list[dict]:
     subsets = {"all": jnp.ones(len(ho), bool)}
     if "pointer" in blocks:
         sl = blocks["pointer"]
-        dth = jnp.abs(jnp.angle(jnp.exp(1j * (pointer_angle(s1_ho, sl) - pointer_angle(s_ho, sl)))))
+        dth = angle_gap(s1_ho, s_ho, sl)
         subsets["pointer_moving"] = dth > args.moving
         subsets["pointer_at_rest"] = dth <= args.moving
+    stride, horizon = cfg.train.num_envs, args.horizon or cfg.planner.horizon
+    w_ho = window_slots(ho, stride, horizon)
+    whole = np.asarray(replay.window_mask(d.s[w_ho], d.next_s[w_ho])[:, -1] > 0) \
+        if len(w_ho) else np.zeros(0, bool)
+    w_ho = w_ho[whole]  # unbroken held-out windows [W, H]
     dcfg = seed_state.dynamics.cfg
     k_cont, k_fresh, k_chi0, k_h256, k_init = jax.random.split(key, 5)
+    fresh_keys = {"fresh": k_fresh, "chi0": k_chi0, "h256": k_h256}
+    train_windows = {}  # rollout_steps -> (s, a, s1, valid) windows of the training rows
 
-    def fresh(dc, k, angle=None):
+    def fresh(name):
+        over, use_angle, key_name = FRESH[name]
+        dc = dataclasses.replace(dcfg, **over)
         st = dyn.init(jax.random.fold_in(k_init, 0), dc, env.state_size, env.action_size,
-                      angle)
-        return train_model(st, s_tr, a_tr, s1_tr, args.updates, dc.batch_size, k)
+                      env.model_angle if use_angle else None)
+        if dc.rollout_steps == 1:
+            return train_model(st, (s_tr, a_tr, s1_tr), args.updates, dc.batch_size,
+                               fresh_keys[key_name])
+        if dc.rollout_steps not in train_windows:
+            w = window_slots(tr, stride, dc.rollout_steps)
+            train_windows[dc.rollout_steps] = (d.s[w], d.action[w], d.next_s[w],
+                                               replay.window_mask(d.s[w], d.next_s[w]))
+        *data, valid = train_windows[dc.rollout_steps]
+        return train_model(st, tuple(data), args.updates, dc.batch_size, fresh_keys[key_name],
+                           valid)
 
-    preds = {}
+    preds, steps = {}, {}
     for name in args.models:
         t0 = time.perf_counter()
-        if name in ("const_velocity", "fresh_angle", "fresh_angle_chi0") and \
-                "pointer" not in blocks:
+        if name in POINTER_ONLY and "pointer" not in blocks:
             continue
         if name == "const_velocity":
-            f = lambda x: const_velocity_step(x, blocks["pointer"], cfg.env.ctrl_dt,  # noqa
-                                              H.POINTER_VEL_SCALE)
-            preds[name] = jax.vmap(f)(s_ho)
-            continue
-        if name == "checkpoint":
-            st = seed_state.dynamics
-        elif name == "continued":
-            st = train_model(seed_state.dynamics, s_tr, a_tr, s1_tr, args.updates,
-                             dcfg.batch_size, k_cont)
-        elif name == "fresh":
-            st = fresh(dcfg, k_fresh)
-        elif name == "fresh_chi0":
-            st = fresh(dataclasses.replace(dcfg, chi=0.0), k_chi0)
-        elif name == "fresh_h256":
-            st = fresh(dataclasses.replace(dcfg, hidden_size=256), k_h256)
-        elif name == "fresh_angle":
-            st = fresh(dcfg, k_fresh, env.model_angle)
-        else:  # fresh_angle_chi0
-            st = fresh(dataclasses.replace(dcfg, chi=0.0), k_chi0, env.model_angle)
-        preds[name] = jax.vmap(lambda x, u: dyn.predict(st.params, x, u))(s_ho, a_ho)
+            steps[name] = lambda x, u: const_velocity_step(  # noqa: E731
+                x, blocks["pointer"], cfg.env.ctrl_dt, H.POINTER_VEL_SCALE)
+        else:
+            if name == "checkpoint":
+                st = seed_state.dynamics
+            elif name == "continued":
+                st = train_model(seed_state.dynamics, (s_tr, a_tr, s1_tr), args.updates,
+                                 dcfg.batch_size, k_cont)
+            else:
+                st = fresh(name)
+            steps[name] = functools.partial(lambda p, x, u: dyn.predict(p, x, u), st.params)
+        preds[name] = jax.vmap(steps[name])(s_ho, a_ho)
         print(f"[probe] {name}: {time.perf_counter() - t0:.1f} s", flush=True)
     rows = []
     for name, pred in preds.items():
@@ -196,11 +275,24 @@ def probe_seed(cfg, env, seed_state, args, key: jax.Array) -> list[dict]:
     frac = {k: float(m.mean()) for k, m in subsets.items()}
     for r in rows:
         r["subset_fraction"] = frac[r["subset"]]
-    return rows
+    drift = []
+    if len(w_ho):
+        real_end = d.next_s[w_ho[:, -1]]
+        steps["no_change"] = lambda x, u: x  # noqa: E731
+        for name, step in steps.items():
+            end = open_loop_end(step, d.s[w_ho[:, 0]], d.action[w_ho])
+            drift.append({"model": name, "horizon": horizon, "windows": len(w_ho),
+                          **drift_row(end, real_end, blocks)})
+    return rows, drift
 
 
-def write(rows: list[dict], out: Path, meta: dict) -> None:
+def write(rows: list[dict], out: Path, meta: dict, drift: list[dict] = ()) -> None:
     out.mkdir(parents=True, exist_ok=True)
+    dkeys = ["seed", "model", "horizon", "windows", "finite", "state_gap", "pointer_angle_gap"]
+    with open(out / "drift.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=dkeys, restval="")
+        w.writeheader()
+        w.writerows(drift)
     keys = ["seed", "model", "subset", "subset_fraction", "block", "rel_error"]
     with open(out / "probe.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=keys)
@@ -220,6 +312,18 @@ def write(rows: list[dict], out: Path, meta: dict) -> None:
                                and r["model"] == model and r["block"] == b]) for b in blocks]
             lines.append(f"| {model} | " + " | ".join(f"{v:.3f}" for v in vals) + " |")
         lines.append("")
+    if drift:
+        gaps = [k for k in ("state_gap", "pointer_angle_gap") if k in drift[0]]
+        lines += [f"## Open-loop drift over {drift[0]['horizon']} control steps (held-out "
+                  f"windows, median {int(np.median([r['windows'] for r in drift]))} a seed)", "",
+                  "Each model rolled out along the logged actions from the window's first "
+                  "real state; gap to the real state at the end (state: mean |.|; pointer: "
+                  "wrapped angle, rad). `no_change` is the real motion itself.", "",
+                  "| model | " + " | ".join(gaps) + " |", "|---|" + "---|" * len(gaps)]
+        for model in dict.fromkeys(r["model"] for r in drift):
+            vals = [np.median([r[g] for r in drift if r["model"] == model]) for g in gaps]
+            lines.append(f"| {model} | " + " | ".join(f"{v:.4f}" for v in vals) + " |")
+        lines.append("")
     (out / "probe.md").write_text("\n".join(lines))
     (out / "meta.json").write_text(json.dumps(meta, indent=1))
 
@@ -230,16 +334,18 @@ def main(argv=None):
     args = parse(argv)
     run, out = Path(args.run), Path(args.out)
     cfg, env, state = load_run(run)
-    rows = []
+    rows, drift = [], []
     for i in range(min(args.seeds, cfg.train.num_seeds)):
         ss = unstack_seed(state.seeds, i) if cfg.train.num_seeds > 1 else state.seeds
-        for r in probe_seed(cfg, env, ss, args, jax.random.fold_in(jax.random.key(0), i)):
-            rows.append({"seed": i, **r})
+        r_i, d_i = probe_seed(cfg, env, ss, args, jax.random.fold_in(jax.random.key(0), i))
+        rows += [{"seed": i, **r} for r in r_i]
+        drift += [{"seed": i, **r} for r in d_i]
         print(f"[probe] seed {i} done", flush=True)
     meta = {"run": str(run), "seeds": min(args.seeds, cfg.train.num_seeds),
             "updates": args.updates, "holdout": args.holdout, "moving": args.moving,
+            "horizon": args.horizon or cfg.planner.horizon,
             "env_steps": int(state.env_steps), "argv": list(argv) if argv else None}
-    write(rows, out, meta)
+    write(rows, out, meta, drift)
     print((out / "probe.md").read_text())
     return rows
 

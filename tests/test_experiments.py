@@ -6,6 +6,7 @@ cache is pointed there too. Each script must leave its PNG, CSV and Markdown beh
 
 from __future__ import annotations
 
+import csv
 import dataclasses
 import json
 import math
@@ -139,6 +140,9 @@ def test_compare_and_report_tiny(tmp_path, oracle_cache):
     assert {(m, "all", "pointer") for m in model_probe.MODELS} <= got
     assert all(math.isfinite(r["rel_error"]) for r in rows if r["subset"] == "all")
     assert "pointer_moving" in (tmp_path / "probe" / "probe.md").read_text()
+    drift = list(csv.DictReader(open(tmp_path / "probe" / "drift.csv")))
+    assert {r["model"] for r in drift} == set(model_probe.MODELS) | {"no_change"}
+    assert all(math.isfinite(float(r["pointer_angle_gap"])) for r in drift)
 
 
 def test_model_probe_const_velocity_and_relative_errors():
@@ -166,6 +170,56 @@ def test_model_probe_const_velocity_and_relative_errors():
                                     jnp.array([False, True, False]))
     moved = float(jnp.abs(s1[1, sl] - s[1, sl]).sum())
     np.testing.assert_allclose(r["pointer"], e / moved, rtol=1e-4)
+
+
+def test_model_probe_drift_windows_against_a_constant_velocity_pointer():
+    # Two envs written interleaved (stride 2), each a pointer turning at its own constant
+    # velocity, env 0 reset once mid-way: the windows of H steps are exactly the unbroken ones,
+    # const_velocity's open-loop end is the real one, and no_change's angle gap is the
+    # distance turned in H steps (wrapped).
+    import jax
+    import jax.numpy as jnp
+
+    from dexjax import replay
+    from dexjax.envs import hand as H
+    from experiments import model_probe
+
+    sl, dt, T, Hz = H.S_POINTER, 0.02, 12, 4
+    step = lambda x, u: model_probe.const_velocity_step(x, sl, dt, H.POINTER_VEL_SCALE)  # noqa
+    w = jnp.array([1.5, -0.7])  # scaled velocities of envs 0 and 1
+    s = jnp.zeros((2, sl.stop)).at[:, sl].set(jnp.stack([jnp.ones(2), jnp.zeros(2), w], -1))
+    S, S1 = [], []
+    for t in range(T):
+        if t == 6:  # env 0's episode ends: a fresh state in its next row
+            s = s.at[0, sl].set(jnp.array([0.0, 1.0, 1.5]))
+        s1 = jax.vmap(lambda x: step(x, None))(s)
+        S.append(s)
+        S1.append(s1)
+        s = s1
+    S, S1 = jnp.stack(S).reshape(2 * T, -1), jnp.stack(S1).reshape(2 * T, -1)  # row = 2t + e
+    A = jnp.zeros((2 * T, 2))
+    slots = model_probe.window_slots(np.arange(2 * T), 2, Hz)
+    assert slots.shape == (2 * T - 2 * (Hz - 1), Hz) and list(slots[1]) == [1, 3, 5, 7]
+    whole = np.asarray(replay.window_mask(S[slots], S1[slots])[:, -1] > 0)
+    starts_t = slots[whole, 0] // 2
+    env = slots[whole, 0] % 2
+    # env 0's windows may not cross the reset between t = 5 and t = 6; env 1's all survive
+    assert set(starts_t[env == 0]) == {0, 1, 2, 6, 7, 8} and set(starts_t[env == 1]) == set(
+        range(T - Hz + 1))
+    slots = slots[whole]
+    real_end = S1[slots[:, -1]]
+    blocks = {"pointer": sl}
+    end = model_probe.open_loop_end(step, S[slots[:, 0]], A[slots])
+    r = model_probe.drift_row(end, real_end, blocks)
+    assert r["pointer_angle_gap"] < 1e-5 and r["state_gap"] < 1e-5 and r["finite"] == 1.0
+    r0 = model_probe.drift_row(model_probe.open_loop_end(lambda x, u: x, S[slots[:, 0]],
+                                                         A[slots]), real_end, blocks)
+    turned = np.abs(np.asarray(w)[env])
+    np.testing.assert_allclose(r0["pointer_angle_gap"],
+                               np.mean(turned * H.POINTER_VEL_SCALE * dt * Hz), rtol=1e-4)
+    # a NaN end is left out of the means, and counted
+    r_nan = model_probe.drift_row(end.at[0].set(jnp.nan), real_end, blocks)
+    assert r_nan["finite"] < 1.0 and r_nan["pointer_angle_gap"] < 1e-5
 
 
 @pytest.mark.slow
