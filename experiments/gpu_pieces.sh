@@ -3,7 +3,10 @@
 # limit loses only itself), and hand them back as ONE tarball: the device returns at most 8
 # files a call and no folder three deep under $OUT, so a study folder cannot come back as is.
 # Usage (repo root, device machine; the wheels in .whl carried; move .whl/pyopengl-*.whl and
-# .whl/glfw-*.whl out first, rendering only: with them the carried tree is over 64 MiB):
+# .whl/glfw-*.whl out first, rendering only: with them the carried tree is over 64 MiB; since
+# session 32 the tree needs ~2 MiB more: repack the tensorstore wheel with its .so stripped,
+# `unzip` it, `strip --strip-unneeded tensorstore/_tensorstore*.so`, `zip -9 -r` it back under the
+# same name (21.9 -> 19.8 MB; pip does not check the RECORD hashes)):
 #   COMPARE_ARGS="--gpu-sized --seeds 5 --env-steps 100000" \
 #     bash experiments/gpu_pieces.sh reach:sac:150 reach:hvat_sac:330
 # A spec is task:method:limit_s; method "oracle" computes that task's oracle for the budget in
