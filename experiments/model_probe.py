@@ -139,9 +139,12 @@ def angle_gap(x: jax.Array, y: jax.Array, sl: slice) -> jax.Array:
 
 
 def open_loop_end(step, s0: jax.Array, a: jax.Array) -> jax.Array:
-    """``[W, n]``: ``step(x, u) -> x'`` iterated from ``s0 [W, n]`` along ``a [W, H, m]``."""
+    """``[W, n]``: ``step(x, u) -> x'`` iterated from ``s0 [W, n]`` along ``a [W, H, m]``
+    (the planner's ``rollout``, its last state)."""
+    from dexjax import planner
+
     def one(x0, u):
-        return jax.lax.scan(lambda x, uk: (step(x, uk), None), x0, u)[0]
+        return planner.rollout(lambda _, x, uk: step(x, uk), None, x0, u)[-1]
 
     return jax.jit(jax.vmap(one))(s0, a)
 
@@ -264,7 +267,7 @@ def probe_seed(cfg, env, seed_state, args, key: jax.Array) -> tuple[list[dict], 
                                  dcfg.batch_size, k_cont)
             else:
                 st = fresh(name)
-            steps[name] = functools.partial(lambda p, x, u: dyn.predict(p, x, u), st.params)
+            steps[name] = functools.partial(dyn.predict, st.params)
         preds[name] = jax.vmap(steps[name])(s_ho, a_ho)
         print(f"[probe] {name}: {time.perf_counter() - t0:.1f} s", flush=True)
     rows = []
