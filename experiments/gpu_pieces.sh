@@ -6,7 +6,8 @@
 # .whl/glfw-*.whl out first, rendering only: with them the carried tree is over 64 MiB; since
 # session 32 the tree needs ~2 MiB more: repack the tensorstore wheel with its .so stripped,
 # `unzip` it, `strip --strip-unneeded tensorstore/_tensorstore*.so`, `zip -9 -r` it back under the
-# same name (21.9 -> 19.8 MB; pip does not check the RECORD hashes)):
+# same name (21.9 -> 19.8 MB; pip does not check the RECORD hashes; session 33 checked that the
+# stripped wheel installs and round-trips a zarr array under this machine's Python 3.12)):
 #   COMPARE_ARGS="--gpu-sized --seeds 5 --env-steps 100000" \
 #     bash experiments/gpu_pieces.sh reach:sac:150 reach:hvat_sac:330
 # A spec is task:method:limit_s; method "oracle" computes that task's oracle for the budget in
