@@ -8,9 +8,10 @@
 # `unzip` it, `strip --strip-unneeded tensorstore/_tensorstore*.so`, `zip -9 -r` it back under the
 # same name (21.9 -> 19.8 MB; pip does not check the RECORD hashes; session 33 checked that the
 # stripped wheel installs and round-trips a zarr array under this machine's Python 3.12));
-# in session 35 the tree was over 64 MiB again (counted in 4 KiB blocks: 65.5 MiB): drop mujoco/mjx/test_data and
-# mujoco/mjx/integration_test from the mujoco_mjx wheel the same way (7.3 -> 0.7 MB; only
-# mjx's own tests read them; session 35 checked that mjx imports and steps without them)):
+# in session 35 the tree was over 64 MiB again (65.5 MiB counted in 4 KiB blocks): drop
+# mujoco/mjx/test_data and mujoco/mjx/integration_test from the mujoco_mjx wheel the same way
+# (7.3 -> 0.7 MB; only mjx's own tests read them; session 35 checked that mjx imports and
+# steps without them)):
 #   COMPARE_ARGS="--gpu-sized --seeds 5 --env-steps 100000" \
 #     bash experiments/gpu_pieces.sh reach:sac:150 reach:hvat_sac:330
 # A spec is task:method:limit_s; method "oracle" computes that task's oracle for the budget in
