@@ -33,9 +33,21 @@ reported: the mean |.| over the state dimensions and, with a pointer, the wrappe
 (rad): the drift an HVAT plan of that length carries on real data (the same quantity as the
 train step's ``hvat_diag/pointer_angle_drift_final_real``, here for any model on fixed data).
 
+With a pointer, every model's action sensitivity is set against the simulator's
+(``--sensitivity`` held-out rows and ``--sensitivity-windows`` windows, 0 to skip): the
+gradient of the pointer angle after one control step
+(``scope = step``: the pointer row of the linearised ``B = ∂s'/∂a`` the iLQR backward pass
+uses, in angle form) and after the ``--horizon``-step open-loop rollout along the logged
+actions (``scope = window``: ``∂θ_H/∂a_{0:H}``, what a plan's pointer motion answers to), both
+from the one-step Jacobians along the rollout (``end_angle_grad``); the reference is
+``HandEnv.true_model_step`` (the planner's true-dynamics mode).
+Reported on the rows where the reference gradient is not ~0 (the fingers can move the pointer):
+the median gradient norm, its median ratio to the reference's (``gain``: < 1, the model sees
+its actions turn the pointer less than they do) and the median cosine to it.
+
 Writes ``probe.csv`` (seed, model, subset, block, relative error), ``drift.csv`` (seed,
-model, horizon, windows, state gap, pointer angle gap) and ``probe.md`` (seed medians) under
-``--out``. Usage::
+model, horizon, windows, state gap, pointer angle gap), ``sensitivity.csv`` and ``probe.md``
+(seed medians) under ``--out``. Usage::
 
     python -m experiments model_probe --run RUN_DIR [--seeds 3] [--updates 5000] --out DIR
 """
@@ -47,12 +59,22 @@ import csv
 import dataclasses
 import functools
 import json
+import os
 import time
 from pathlib import Path
 
-import jax
-import jax.numpy as jnp
-import numpy as np
+# XLA CPU's multi-threaded Eigen pool can wedge on the large vmapped ``jacfwd`` graphs of the
+# sensitivity tables: twice in session 36 on the 2-core machine a probe sat at 0 % CPU in
+# ``block_until_ready`` for good (PyAutoLabs/PyAutoFit#1530 reports the same wedge on vmap
+# graphs and this flag as its cure). It only takes effect when jax's backend starts after this
+# import (the command line), not inside a process that already started it (the tests).
+if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = " ".join([os.environ.get("XLA_FLAGS", ""),
+                                        "--xla_cpu_multi_thread_eigen=false"]).strip()
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
 
 # Fresh models: name -> (DynamicsConfig overrides, pointer angle prior, training key name).
 FRESH = {
@@ -80,6 +102,11 @@ def parse(argv=None):
     p.add_argument("--moving", type=float, default=1e-3, help="rad a step: the pointer turns")
     p.add_argument("--horizon", type=int, default=0,
                    help="open-loop drift windows, control steps (0: the run's planner.horizon)")
+    p.add_argument("--sensitivity", type=int, default=128,
+                   help="held-out rows whose one-step action gradients are compared (0: none)")
+    p.add_argument("--sensitivity-windows", type=int, default=16,
+                   help="held-out windows whose horizon action gradients are compared (0: "
+                        "none; the simulator's costs ~H x action_size MJX steps a window)")
     p.add_argument("--models", default=",".join(MODELS))
     p.add_argument("--out", required=True)
     a = p.parse_args(argv)
@@ -89,8 +116,9 @@ def parse(argv=None):
         p.error(f"unknown --models {bad}; choose from {list(MODELS)}")
     if not 0.0 < a.holdout < 1.0:
         p.error(f"--holdout must be in (0, 1), got {a.holdout}")
-    if a.seeds < 1 or a.updates < 0 or a.horizon < 0:
-        p.error("--seeds must be >= 1, --updates >= 0 and --horizon >= 0")
+    if a.seeds < 1 or min(a.updates, a.horizon, a.sensitivity, a.sensitivity_windows) < 0:
+        p.error("--seeds must be >= 1, --updates, --horizon, --sensitivity and "
+                "--sensitivity-windows >= 0")
     return a
 
 
@@ -162,6 +190,54 @@ def drift_row(end: jax.Array, real_end: jax.Array, blocks: dict) -> dict[str, fl
     return row
 
 
+def end_angle_grad(step, s0: jax.Array, a: jax.Array, sl: slice, chunk: int = 32) -> jax.Array:
+    """``[W, H, m]``: the gradient of the pointer angle at the end of the open-loop rollout of
+    ``step`` from ``s0 [W, n]`` along ``a [W, H, m]`` with respect to those actions (``H = 1``:
+    the angle row of the one-step ``B = ∂s'/∂a``).
+
+    Computed as the iLQR backward pass sees it: the rollout's one-step Jacobians ``A_k``,
+    ``B_k`` (``jax.jacfwd``, vmapped over ``chunk`` points at a time, never through the
+    rollout's scan) chained backwards, ``∂θ_H/∂a_k = ∇θ(s_H)ᵀ A_{H-1} ... A_{k+1} B_k``. Exact
+    for any differentiable ``step``; a ``jacfwd`` through the whole rollout of the MJX step,
+    vmapped over 16 windows, wedged XLA's CPU runtime (0 % CPU for good) in session 36."""
+    from dexjax import planner
+
+    w, hz, m = a.shape
+    xs = jax.jit(jax.vmap(lambda x0, u: planner.rollout(lambda _, x, uk: step(x, uk), None, x0,
+                                                        u)))(s0, a)  # [W, H+1, n]
+    n = xs.shape[-1]
+    px, pu = xs[:, :-1].reshape(w * hz, n), a.reshape(w * hz, m)
+    pad = -len(px) % chunk
+    px = jnp.concatenate([px, jnp.repeat(px[-1:], pad, 0)])
+    pu = jnp.concatenate([pu, jnp.repeat(pu[-1:], pad, 0)])
+    jac = jax.jit(jax.vmap(jax.jacfwd(step, argnums=(0, 1))))
+    parts = [jac(px[i:i + chunk], pu[i:i + chunk]) for i in range(0, len(px), chunk)]
+    big_a = jnp.concatenate([p[0] for p in parts])[:w * hz].reshape(w, hz, n, n)
+    big_b = jnp.concatenate([p[1] for p in parts])[:w * hz].reshape(w, hz, n, m)
+    g = jax.vmap(jax.grad(lambda x: pointer_angle(x, sl)))(xs[:, -1])  # [W, n]
+    grads = []
+    for k in reversed(range(hz)):
+        grads.append(jnp.einsum("wn,wnm->wm", g, big_b[:, k]))
+        g = jnp.einsum("wn,wnj->wj", g, big_a[:, k])
+    return jnp.stack(grads[::-1], 1)
+
+
+def sensitivity_row(g: jax.Array, ref: jax.Array, floor: float = 1e-3) -> dict[str, float]:
+    """A model's action gradients ``g [W, ...]`` against the reference ``ref [W, ...]``, on the
+    rows where both are finite and ``|ref| > floor``: medians of ``|g|``, ``|ref|``, the
+    ratio ``|g| / |ref|`` (``gain``) and the cosine; ``rows``: the fraction of rows used."""
+    g, ref = np.asarray(g).reshape(len(g), -1), np.asarray(ref).reshape(len(ref), -1)
+    n, n_ref = np.linalg.norm(g, axis=1), np.linalg.norm(ref, axis=1)
+    ok = np.isfinite(n) & np.isfinite(n_ref) & (n_ref > floor)
+    if not ok.any():
+        return {"rows": 0.0, "grad_norm": np.nan, "ref_norm": np.nan, "gain": np.nan,
+                "cos": np.nan}
+    cos = (g[ok] * ref[ok]).sum(1) / np.maximum(n[ok] * n_ref[ok], 1e-12)
+    return {"rows": float(ok.mean()), "grad_norm": float(np.median(n[ok])),
+            "ref_norm": float(np.median(n_ref[ok])), "gain": float(np.median(n[ok] / n_ref[ok])),
+            "cos": float(np.median(cos))}
+
+
 def train_model(state, data: tuple, updates: int, batch_size: int, key: jax.Array,
                 valid: jax.Array | None = None):
     """``updates`` ensemble updates (``dexjax.dynamics.update``) on batches drawn from
@@ -204,8 +280,10 @@ def load_run(run: Path):
     return cfg, built.eval_env, state
 
 
-def probe_seed(cfg, env, seed_state, args, key: jax.Array) -> tuple[list[dict], list[dict]]:
-    """The rows of ``probe.csv`` and of ``drift.csv`` for one seed's ``SeedState``."""
+def probe_seed(cfg, env, seed_state, args, key: jax.Array
+               ) -> tuple[list[dict], list[dict], list[dict]]:
+    """The rows of ``probe.csv``, ``drift.csv`` and ``sensitivity.csv`` for one seed's
+    ``SeedState``."""
     from dexjax import dynamics as dyn
     from dexjax import replay
     from dexjax.envs import hand as H
@@ -286,10 +364,38 @@ def probe_seed(cfg, env, seed_state, args, key: jax.Array) -> tuple[list[dict], 
             end = open_loop_end(step, d.s[w_ho[:, 0]], d.action[w_ho])
             drift.append({"model": name, "horizon": horizon, "windows": len(w_ho),
                           **drift_row(end, real_end, blocks)})
-    return rows, drift
+    sens = []
+    if (args.sensitivity or args.sensitivity_windows) and "pointer" in blocks:
+        sl = blocks["pointer"]
+        steps.pop("no_change", None)
+        scopes = {}
+        if args.sensitivity:
+            n_row = min(args.sensitivity, len(ho))
+            r_idx = np.linspace(0, len(ho) - 1, n_row).round().astype(np.int64)
+            scopes["step"] = (s_ho[r_idx], a_ho[r_idx][:, None])
+        if args.sensitivity_windows and len(w_ho):
+            w_idx = np.linspace(0, len(w_ho) - 1, min(args.sensitivity_windows, len(w_ho)))
+            w_sel = w_ho[w_idx.round().astype(np.int64)]
+            scopes["window"] = (d.s[w_sel[:, 0]], d.action[w_sel])
+        true_step = functools.partial(env.true_model_step, ())
+        for scope, (s0, a) in scopes.items():
+            t0 = time.perf_counter()
+            ref = jax.block_until_ready(end_angle_grad(true_step, s0, a, sl))
+            print(f"[probe] simulator's {scope} gradients: {time.perf_counter() - t0:.1f} s",
+                  flush=True)
+            for name, step in steps.items():
+                sens.append({"model": name, "scope": scope, "horizon": a.shape[1],
+                             "n": len(s0), **sensitivity_row(end_angle_grad(step, s0, a, sl),
+                                                            ref)})
+            print(f"[probe] sensitivity {scope}: {time.perf_counter() - t0:.1f} s", flush=True)
+    return rows, drift, sens
 
 
-def write(rows: list[dict], out: Path, meta: dict, drift: list[dict] = ()) -> None:
+SENS_KEYS = ("rows", "grad_norm", "ref_norm", "gain", "cos")
+
+
+def write(rows: list[dict], out: Path, meta: dict, drift: list[dict] = (),
+          sens: list[dict] = ()) -> None:
     out.mkdir(parents=True, exist_ok=True)
     dkeys = ["seed", "model", "horizon", "windows", "finite", "state_gap", "pointer_angle_gap"]
     with open(out / "drift.csv", "w", newline="") as f:
@@ -301,6 +407,10 @@ def write(rows: list[dict], out: Path, meta: dict, drift: list[dict] = ()) -> No
         w = csv.DictWriter(f, fieldnames=keys)
         w.writeheader()
         w.writerows(rows)
+    with open(out / "sensitivity.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=["seed", "model", "scope", "horizon", "n", *SENS_KEYS])
+        w.writeheader()
+        w.writerows(sens)
     blocks = list(dict.fromkeys(r["block"] for r in rows))
     lines = [f"# Model probe of `{meta['run']}`", "",
              f"Relative one-step error on the newest {meta['holdout']:.0%} of each seed's real "
@@ -327,6 +437,19 @@ def write(rows: list[dict], out: Path, meta: dict, drift: list[dict] = ()) -> No
             vals = [np.median([r[g] for r in drift if r["model"] == model]) for g in gaps]
             lines.append(f"| {model} | " + " | ".join(f"{v:.4f}" for v in vals) + " |")
         lines.append("")
+    for scope in dict.fromkeys(r["scope"] for r in sens):
+        sub = [r for r in sens if r["scope"] == scope]
+        lines += [f"## Action sensitivity of the pointer angle, {scope} "
+                  f"({sub[0]['horizon']} control step(s), {sub[0]['n']} held-out rows a seed)", "",
+                  "Gradient of the pointer angle at the end with respect to the actions "
+                  "(rad per unit action), against the simulator's (`ref_norm`), on the rows "
+                  "where that is not ~0 (`rows`: their fraction). `gain` = |model| / |sim|, "
+                  "`cos`: cosine to the simulator's gradient (medians; seed medians).", "",
+                  "| model | " + " | ".join(SENS_KEYS) + " |", "|---|" + "---|" * len(SENS_KEYS)]
+        for model in dict.fromkeys(r["model"] for r in sub):
+            vals = [np.nanmedian([r[k] for r in sub if r["model"] == model]) for k in SENS_KEYS]
+            lines.append(f"| {model} | " + " | ".join(f"{v:.4f}" for v in vals) + " |")
+        lines.append("")
     (out / "probe.md").write_text("\n".join(lines))
     (out / "meta.json").write_text(json.dumps(meta, indent=1))
 
@@ -337,18 +460,20 @@ def main(argv=None):
     args = parse(argv)
     run, out = Path(args.run), Path(args.out)
     cfg, env, state = load_run(run)
-    rows, drift = [], []
+    rows, drift, sens = [], [], []
     for i in range(min(args.seeds, cfg.train.num_seeds)):
         ss = unstack_seed(state.seeds, i) if cfg.train.num_seeds > 1 else state.seeds
-        r_i, d_i = probe_seed(cfg, env, ss, args, jax.random.fold_in(jax.random.key(0), i))
+        r_i, d_i, s_i = probe_seed(cfg, env, ss, args, jax.random.fold_in(jax.random.key(0), i))
         rows += [{"seed": i, **r} for r in r_i]
         drift += [{"seed": i, **r} for r in d_i]
+        sens += [{"seed": i, **r} for r in s_i]
         print(f"[probe] seed {i} done", flush=True)
     meta = {"run": str(run), "seeds": min(args.seeds, cfg.train.num_seeds),
             "updates": args.updates, "holdout": args.holdout, "moving": args.moving,
-            "horizon": args.horizon or cfg.planner.horizon,
+            "horizon": args.horizon or cfg.planner.horizon, "sensitivity": args.sensitivity,
+            "sensitivity_windows": args.sensitivity_windows,
             "env_steps": int(state.env_steps), "argv": list(argv) if argv else None}
-    write(rows, out, meta, drift)
+    write(rows, out, meta, drift, sens)
     print((out / "probe.md").read_text())
     return rows
 

@@ -135,7 +135,8 @@ def test_compare_and_report_tiny(tmp_path, oracle_cache):
     from experiments import model_probe
 
     rows = model_probe.main(["--run", str(out / "train_runs" / "pointer-hvat_sac"), "--seeds",
-                             "1", "--updates", "2", "--out", str(tmp_path / "probe")])
+                             "1", "--updates", "2", "--sensitivity", "4",
+                             "--sensitivity-windows", "2", "--out", str(tmp_path / "probe")])
     got = {(r["model"], r["subset"], r["block"]) for r in rows}
     assert {(m, "all", "pointer") for m in model_probe.MODELS} <= got
     assert all(math.isfinite(r["rel_error"]) for r in rows if r["subset"] == "all")
@@ -143,6 +144,11 @@ def test_compare_and_report_tiny(tmp_path, oracle_cache):
     drift = list(csv.DictReader(open(tmp_path / "probe" / "drift.csv")))
     assert {r["model"] for r in drift} == set(model_probe.MODELS) | {"no_change"}
     assert all(math.isfinite(float(r["pointer_angle_gap"])) for r in drift)
+    sens = list(csv.DictReader(open(tmp_path / "probe" / "sensitivity.csv")))
+    assert {(r["model"], r["scope"]) for r in sens} == {
+        (m, s) for m in model_probe.MODELS for s in ("step", "window")}
+    assert "Action sensitivity of the pointer angle, window" in (
+        tmp_path / "probe" / "probe.md").read_text()
 
 
 def test_model_probe_const_velocity_and_relative_errors():
@@ -220,6 +226,62 @@ def test_model_probe_drift_windows_against_a_constant_velocity_pointer():
     # a NaN end is left out of the means, and counted
     r_nan = model_probe.drift_row(end.at[0].set(jnp.nan), real_end, blocks)
     assert r_nan["finite"] < 1.0 and r_nan["pointer_angle_gap"] < 1e-5
+
+
+def test_model_probe_sensitivity_of_a_pointer_turned_by_the_first_action():
+    # A step that turns the pointer by k u[0] rad: the end angle after H steps has gradient k
+    # on every step's first action and 0 elsewhere; against it, a model at half the gain has
+    # gain 0.5 and cosine 1, the opposite sign cosine -1, and rows whose reference gradient is
+    # ~0 are left out.
+    import jax.numpy as jnp
+
+    from dexjax.envs import hand as H
+    from experiments import model_probe
+
+    sl, k, Hz = H.S_POINTER, 0.3, 4
+
+    def turn(gain):
+        def step(x, u):
+            th = model_probe.pointer_angle(x, sl) + gain * u[0]
+            return x.at[sl.start].set(jnp.cos(th)).at[sl.start + 1].set(jnp.sin(th))
+        return step
+
+    th0 = jnp.array([0.2, 3.0, -2.5])
+    s0 = jnp.zeros((3, sl.stop)).at[:, sl.start].set(jnp.cos(th0)).at[:, sl.start + 1].set(
+        jnp.sin(th0))
+    a = jnp.linspace(-0.9, 0.9, 3 * Hz * 2).reshape(3, Hz, 2)
+    g = model_probe.end_angle_grad(turn(k), s0, a, sl)
+    want = np.zeros((3, Hz, 2))
+    want[..., 0] = k
+    np.testing.assert_allclose(g, want, atol=1e-5)
+    r = model_probe.sensitivity_row(model_probe.end_angle_grad(turn(k / 2), s0, a, sl), g)
+    assert r["rows"] == 1.0 and abs(r["gain"] - 0.5) < 1e-4 and abs(r["cos"] - 1) < 1e-5
+    np.testing.assert_allclose(r["ref_norm"], k * np.sqrt(Hz), rtol=1e-5)
+    assert abs(model_probe.sensitivity_row(-g, g)["cos"] + 1) < 1e-5
+    r = model_probe.sensitivity_row(g, g.at[0].set(0.0))
+    assert abs(r["rows"] - 2 / 3) < 1e-6
+    assert model_probe.sensitivity_row(g, 0 * g)["rows"] == 0.0
+    # with a state-dependent gain (A_k matters) the chained one-step Jacobians equal jacfwd
+    # through the whole rollout
+    import jax
+
+    def bent(x, u):
+        th = model_probe.pointer_angle(x, sl)
+        th = th + k * u[0] * (1 + 0.5 * jnp.cos(th)) + 0.2 * u[1] * x[0]
+        return x.at[sl.start].set(jnp.cos(th)).at[sl.start + 1].set(jnp.sin(th)).at[0].add(
+            0.1 * u[1])
+
+    def direct(x0, u):
+        def angle(u):
+            x = x0
+            for t in range(Hz):
+                x = bent(x, u[t])
+            return model_probe.pointer_angle(x, sl)
+        return jax.jacfwd(angle)(u)
+
+    s0 = s0.at[:, 0].set(jnp.array([0.5, -1.0, 2.0]))
+    np.testing.assert_allclose(model_probe.end_angle_grad(bent, s0, a, sl, chunk=5),
+                               jax.vmap(direct)(s0, a), rtol=1e-4, atol=1e-6)
 
 
 @pytest.mark.slow
