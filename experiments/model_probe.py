@@ -18,8 +18,8 @@ a step) and where it is at rest. Models compared (every one an ensemble of
 - ``fresh_h256``: the same at the paper's width (hidden 256);
 - ``fresh_angle`` / ``fresh_angle_chi0`` (pointer only): ``fresh`` / ``fresh_chi0`` with the
   pointer's kinematic prior (``dynamics.angle_prior``, ``dexjax.dynamics.encode_delta``);
-- ``fresh_angle_chi0_h128`` / ``fresh_angle_chi0_h256``: ``fresh_angle_chi0`` 2x / 4x wider
-  (does model capacity close the pointer's gap?);
+- ``fresh_angle_chi0_h128`` / ``fresh_angle_chi0_h256`` / ``fresh_angle_chi0_h512``:
+  ``fresh_angle_chi0`` 2x / 4x / 8x wider (does model capacity close the pointer's gap?);
 - ``fresh_angle_chi0_r5`` / ``fresh_angle_chi0_h256_r5``: the same trained on 5-step
   windows of the training rows (``dynamics.rollout_steps = 5``, the multi-step regression);
 - ``const_velocity`` (pointer only, no learning): the hand blocks unchanged and the pointer
@@ -85,6 +85,7 @@ FRESH = {
     "fresh_angle_chi0": ({"chi": 0.0}, True, "chi0"),
     "fresh_angle_chi0_h128": ({"chi": 0.0, "hidden_size": 128}, True, "chi0"),
     "fresh_angle_chi0_h256": ({"chi": 0.0, "hidden_size": 256}, True, "chi0"),
+    "fresh_angle_chi0_h512": ({"chi": 0.0, "hidden_size": 512}, True, "chi0"),
     "fresh_angle_chi0_r5": ({"chi": 0.0, "rollout_steps": 5}, True, "chi0"),
     "fresh_angle_chi0_h256_r5": ({"chi": 0.0, "hidden_size": 256, "rollout_steps": 5}, True,
                                  "chi0"),
@@ -394,6 +395,16 @@ def probe_seed(cfg, env, seed_state, args, key: jax.Array
 SENS_KEYS = ("rows", "grad_norm", "ref_norm", "gain", "cos")
 
 
+def median_table(rows: list[dict], keys) -> list[str]:
+    """Markdown lines of a table: one row a model, the median over seeds (NaNs left out) of
+    each of ``keys`` in ``rows``."""
+    out = ["| model | " + " | ".join(keys) + " |", "|---|" + "---|" * len(keys)]
+    for model in dict.fromkeys(r["model"] for r in rows):
+        vals = [np.nanmedian([r[k] for r in rows if r["model"] == model]) for k in keys]
+        out.append(f"| {model} | " + " | ".join(f"{v:.4f}" for v in vals) + " |")
+    return out
+
+
 def write(rows: list[dict], out: Path, meta: dict, drift: list[dict] = (),
           sens: list[dict] = ()) -> None:
     out.mkdir(parents=True, exist_ok=True)
@@ -432,11 +443,7 @@ def write(rows: list[dict], out: Path, meta: dict, drift: list[dict] = (),
                   "Each model rolled out along the logged actions from the window's first "
                   "real state; gap to the real state at the end (state: mean |.|; pointer: "
                   "wrapped angle, rad). `no_change` is the real motion itself.", "",
-                  "| model | " + " | ".join(gaps) + " |", "|---|" + "---|" * len(gaps)]
-        for model in dict.fromkeys(r["model"] for r in drift):
-            vals = [np.median([r[g] for r in drift if r["model"] == model]) for g in gaps]
-            lines.append(f"| {model} | " + " | ".join(f"{v:.4f}" for v in vals) + " |")
-        lines.append("")
+                  *median_table(drift, gaps), ""]
     for scope in dict.fromkeys(r["scope"] for r in sens):
         sub = [r for r in sens if r["scope"] == scope]
         lines += [f"## Action sensitivity of the pointer angle, {scope} "
@@ -445,11 +452,7 @@ def write(rows: list[dict], out: Path, meta: dict, drift: list[dict] = (),
                   "(rad per unit action), against the simulator's (`ref_norm`), on the rows "
                   "where that is not ~0 (`rows`: their fraction). `gain` = |model| / |sim|, "
                   "`cos`: cosine to the simulator's gradient (medians; seed medians).", "",
-                  "| model | " + " | ".join(SENS_KEYS) + " |", "|---|" + "---|" * len(SENS_KEYS)]
-        for model in dict.fromkeys(r["model"] for r in sub):
-            vals = [np.nanmedian([r[k] for r in sub if r["model"] == model]) for k in SENS_KEYS]
-            lines.append(f"| {model} | " + " | ".join(f"{v:.4f}" for v in vals) + " |")
-        lines.append("")
+                  *median_table(sub, SENS_KEYS), ""]
     (out / "probe.md").write_text("\n".join(lines))
     (out / "meta.json").write_text(json.dumps(meta, indent=1))
 
