@@ -63,11 +63,12 @@ import os
 import time
 from pathlib import Path
 
-# XLA CPU's multi-threaded Eigen pool can wedge on the large vmapped ``jacfwd`` graphs of the
-# sensitivity tables: twice in session 36 on the 2-core machine a probe sat at 0 % CPU in
-# ``block_until_ready`` for good (PyAutoLabs/PyAutoFit#1530 reports the same wedge on vmap
-# graphs and this flag as its cure). It only takes effect when jax's backend starts after this
-# import (the command line), not inside a process that already started it (the tests).
+# Single-threaded Eigen on XLA's CPU backend, as this probe's committed results ran (session 36).
+# It was set against a wedge (0 % CPU in ``block_until_ready`` for good) on a ``jacfwd``
+# through a whole vmapped MJX rollout, the cure PyAutoLabs/PyAutoFit#1530 reports for such
+# wedges on vmap graphs; here the wedge came back with the flag set, and what avoids it is
+# ``end_angle_grad``'s chained one-step Jacobians. It only takes effect when jax's backend
+# starts after this import (the command line), not inside a running process (the tests).
 if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = " ".join([os.environ.get("XLA_FLAGS", ""),
                                         "--xla_cpu_multi_thread_eigen=false"]).strip()
@@ -107,7 +108,8 @@ def parse(argv=None):
                    help="held-out rows whose one-step action gradients are compared (0: none)")
     p.add_argument("--sensitivity-windows", type=int, default=16,
                    help="held-out windows whose horizon action gradients are compared (0: "
-                        "none; the simulator's costs ~H x action_size MJX steps a window)")
+                        "none; the simulator's cost ~H x (state + action size) MJX step "
+                        "tangents a window)")
     p.add_argument("--models", default=",".join(MODELS))
     p.add_argument("--out", required=True)
     a = p.parse_args(argv)
