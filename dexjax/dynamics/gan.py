@@ -32,7 +32,8 @@ regression term of eq. 3 is averaged along the member's own open-loop rollout,
 ``ŝ_0 = s_0``, ``ŝ_{k+1} = ŝ_k + Dyn(ŝ_k, a_k)``, the error at step ``k`` being
 ``norm(s_{k+1} - ŝ_k) - Dyn_norm(ŝ_k, a_k)`` (so the error of ``ŝ_{k+1}`` in normalised-``Δs``
 units), squared and divided by ``(k+1)²`` (per step of drift), differentiated through the whole
-rollout and masked where a window crosses an episode end (``rollout_regression``). ``K = 1`` is eq. 3 exactly. The adversarial term, the discriminator, the normaliser and
+rollout and masked where a window crosses an episode end (``rollout_regression``).
+``K = 1`` is eq. 3 exactly. The adversarial term, the discriminator, the normaliser and
 ``u_ref`` use the windows' first transitions. The planner rolls the model out ``H`` steps
 open loop; a one-step fit leaves that drift untrained (issue 7's probe on the pointer).
 """
