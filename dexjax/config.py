@@ -85,6 +85,15 @@ class DynamicsConfig:
     ``dexjax.dynamics.encode_delta``). Off (the paper's eq. 2, ``Δcos``, ``Δsin`` learnt as
     they are) by default; issue 7's probe found the plain model no better than "no change" on
     the pointer block."""
+    turn_weight: float = 1.0
+    """Pointer only, with ``angle_prior``: regression weight of the transitions in which the
+    pointer turns by more than ``turn_threshold`` rad (the rest weigh 1; eq. 3's mean becomes
+    the weighted mean, so the loss keeps its scale). 1 is eq. 3. Not in the paper: issue 7's
+    probe found the models seeing only 0.2 - 0.4 of the simulator's action gradient of the
+    pointer angle where the fingers touch it, about a fifth of the real data."""
+    turn_threshold: float = 1e-3
+    """Rotation (rad a control step) beyond which a transition counts as turning
+    (``turn_weight``)."""
     rollout_steps: int = 1
     """Transitions per training window: 1 is eq. 3's one-step fit; K > 1 fits the regression
     term along the member's own K-step open-loop rollout on windows of real data (not in the
@@ -527,6 +536,12 @@ class Config:
             raise ValueError(f"replay.capacity ({r.capacity}) must hold one window of every env: "
                              f">= dynamics.rollout_steps * train.num_envs "
                              f"({d.rollout_steps * t.num_envs})")
+        _positive("dynamics.turn_weight", d.turn_weight)
+        _nonnegative("dynamics.turn_threshold", d.turn_threshold)
+        if d.turn_weight != 1.0 and not d.angle_prior:
+            raise ValueError("dynamics.turn_weight weights the pointer's turning transitions "
+                             "and needs dynamics.angle_prior=True (which locates the hinge), "
+                             f"got turn_weight={d.turn_weight!r}, angle_prior=False")
         if d.angle_prior and e.task != "pointer":
             raise ValueError("dynamics.angle_prior models the pointer's hinge and needs "
                              f"env.task='pointer', got env.task={e.task!r}")

@@ -20,6 +20,8 @@ a step) and where it is at rest. Models compared (every one an ensemble of
   pointer's kinematic prior (``dynamics.angle_prior``, ``dexjax.dynamics.encode_delta``);
 - ``fresh_angle_chi0_h128`` / ``fresh_angle_chi0_h256`` / ``fresh_angle_chi0_h512``:
   ``fresh_angle_chi0`` 2x / 4x / 8x wider (does model capacity close the pointer's gap?);
+- ``fresh_angle_chi0_turn4`` / ``fresh_angle_chi0_turn16``: ``fresh_angle_chi0`` with the
+  turning transitions weighted 4x / 16x in the regression (``dynamics.turn_weight``);
 - ``fresh_angle_chi0_r5`` / ``fresh_angle_chi0_h256_r5``: the same trained on 5-step
   windows of the training rows (``dynamics.rollout_steps = 5``, the multi-step regression);
 - ``const_velocity`` (pointer only, no learning): the hand blocks unchanged and the pointer
@@ -87,6 +89,8 @@ FRESH = {
     "fresh_angle_chi0_h128": ({"chi": 0.0, "hidden_size": 128}, True, "chi0"),
     "fresh_angle_chi0_h256": ({"chi": 0.0, "hidden_size": 256}, True, "chi0"),
     "fresh_angle_chi0_h512": ({"chi": 0.0, "hidden_size": 512}, True, "chi0"),
+    "fresh_angle_chi0_turn4": ({"chi": 0.0, "turn_weight": 4.0}, True, "chi0"),
+    "fresh_angle_chi0_turn16": ({"chi": 0.0, "turn_weight": 16.0}, True, "chi0"),
     "fresh_angle_chi0_r5": ({"chi": 0.0, "rollout_steps": 5}, True, "chi0"),
     "fresh_angle_chi0_h256_r5": ({"chi": 0.0, "hidden_size": 256, "rollout_steps": 5}, True,
                                  "chi0"),

@@ -512,3 +512,65 @@ def test_rollout_update_takes_windows_and_rejects_rows():
         Config().replace(**{"dynamics.rollout_steps": 10, "train.num_envs": 64,
                             "replay.capacity": 512, "sac.batch_size": 256,
                             "dynamics.batch_size": 256}).validate()
+
+
+def test_turn_weight_is_a_weighted_eq3_mean():
+    # turn_weights: w where the hinge turns by more than the threshold (wrapped), 1 elsewhere,
+    # None at w = 1 or without a hinge; the one-step and the multi-step regression become the
+    # hand-computed weighted means; w = 1 is eq. 3 exactly; bad settings are rejected.
+    K, B, thr, w = 3, 32, 0.1, 4.0
+    s, a, s1 = _hinge_windows(jax.random.key(11), B, K)
+    cfg = dataclasses.replace(CFG, chi=0.0, turn_weight=w, turn_threshold=thr)
+    th0 = np.arctan2(np.asarray(s[..., 2]), np.asarray(s[..., 1]))
+    th1 = np.arctan2(np.asarray(s1[..., 2]), np.asarray(s1[..., 1]))
+    turned = np.abs(np.angle(np.exp(1j * (th1 - th0))))
+    want = np.where(turned > thr, w, 1.0)
+    assert 0 < (want == w).mean() < 1  # both kinds of rows present
+    np.testing.assert_array_equal(gan.turn_weights(HINGE, cfg, s, s1), want)
+    assert gan.turn_weights(None, cfg, s, s1) is None
+    assert gan.turn_weights(HINGE, dataclasses.replace(cfg, turn_weight=1.0), s, s1) is None
+
+    state = dyn.init(jax.random.key(0), cfg, N, M, HINGE)
+    p = state.params
+    norm = p.norm.update(jnp.concatenate([s[:, 0], a[:, 0]], -1),
+                         dyn.encode_delta(HINGE, s[:, 0], s1[:, 0]))
+    gen0, disc0 = (jax.tree.map(lambda x: x[0], t) for t in (p.gen, state.disc))
+
+    def row_err(s_, a_, s1_):
+        dn = p.gen_def.apply(gen0, (jnp.concatenate([s_, a_], -1) - norm.in_mean) / norm.in_std)
+        t = (dyn.encode_delta(HINGE, s_, s1_) - norm.out_mean) / norm.out_std
+        return np.asarray(jnp.mean((t - dn) ** 2, -1))
+
+    e0 = row_err(s[:, 0], a[:, 0], s1[:, 0])
+    for c, expect in ((cfg, np.sum(want[:, 0] * e0) / np.sum(want[:, 0])),
+                      (dataclasses.replace(cfg, turn_weight=1.0), e0.mean())):
+        loss, aux = gan.generator_loss(gen0, disc0, (s[:, 0], a[:, 0], s1[:, 0]), norm,
+                                       p.gen_def, state.disc_def, c, HINGE)
+        np.testing.assert_allclose(loss, expect, rtol=1e-5)
+        np.testing.assert_allclose(aux["reg_loss"], expect, rtol=1e-5)
+    # windows: every (b, k) of the member's own rollout weighted by its real transition
+    valid = jnp.ones((B, K)).at[0, 2].set(0.0)
+    s_hat, total, count = s[:, 0], 0.0, 0.0
+    for k in range(K):
+        e = row_err(s_hat, a[:, k], s1[:, k]) / (k + 1) ** 2
+        wk = want[:, k] * np.asarray(valid[:, k])
+        total, count = total + np.sum(wk * e), count + np.sum(wk)
+        dn = p.gen_def.apply(gen0, (jnp.concatenate([s_hat, a[:, k]], -1) - norm.in_mean)
+                             / norm.in_std)
+        s_hat = dyn.decode_delta(HINGE, s_hat, dn * norm.out_std + norm.out_mean)
+    wcfg = dataclasses.replace(cfg, rollout_steps=K)
+    _, aux = gan.generator_loss(gen0, disc0, (s, a, s1, valid), norm, p.gen_def,
+                                state.disc_def, wcfg, HINGE)
+    np.testing.assert_allclose(aux["rollout_loss"], total / count, rtol=1e-5)
+
+    from dexjax.config import Config
+
+    ptr = {"env.task": "pointer", "dynamics.angle_prior": True}
+    Config().replace(**ptr, **{"dynamics.turn_weight": 4.0}).validate()
+    with pytest.raises(ValueError, match="turn_weight .*needs dynamics.angle_prior"):
+        Config().replace(**{"env.task": "pointer", "dynamics.turn_weight": 4.0}).validate()
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="dynamics.turn_weight must be > 0"):
+            Config().replace(**ptr, **{"dynamics.turn_weight": bad}).validate()
+    with pytest.raises(ValueError, match="dynamics.turn_threshold"):
+        Config().replace(**ptr, **{"dynamics.turn_threshold": -1e-3}).validate()

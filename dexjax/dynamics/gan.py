@@ -36,6 +36,10 @@ rollout and masked where a window crosses an episode end (``rollout_regression``
 ``K = 1`` is eq. 3 exactly. The adversarial term, the discriminator, the normaliser and
 ``u_ref`` use the windows' first transitions. The planner rolls the model out ``H`` steps
 open loop; a one-step fit leaves that drift untrained (issue 7's probe on the pointer).
+
+Turn weighting (``DynamicsConfig.turn_weight = w != 1``, pointer with ``angle_prior``, not in
+the paper): every regression mean above becomes a weighted mean, the transitions in which the
+pointer turns by more than ``turn_threshold`` weighing ``w`` and the rest 1 (``turn_weights``).
 """
 
 from __future__ import annotations
@@ -135,14 +139,36 @@ def init(key: Array, cfg: DynamicsConfig, state_size: int, action_size: int,
 # ------------------------------------------------------------------------------------ losses
 
 
-def generator_objective(logit_fake: Array, dn_pred: Array, dn_true: Array, chi: float) -> Array:
+def generator_objective(logit_fake: Array, dn_pred: Array, dn_true: Array, chi: float,
+                        weight: Array | None = None) -> Array:
     """Eq. 3 from its pieces: ``χ mean log(1 - sigmoid(logit_fake)) + (1-χ) mean (dn_true -
-    dn_pred)²``. ``logit_fake [B]`` (ignored when ``chi == 0``), ``dn_* [B, n]`` -> ``[]``."""
-    reg = jnp.mean((dn_true - dn_pred) ** 2)
+    dn_pred)²``. ``logit_fake [B]`` (ignored when ``chi == 0``), ``dn_* [B, n]`` -> ``[]``.
+    ``weight [B]`` (``turn_weights``) makes the regression mean a weighted mean over rows."""
+    reg = _weighted_mean(jnp.mean((dn_true - dn_pred) ** 2, -1), weight)
     if chi == 0.0:  # static: the no-GAN ablation never touches the discriminator
         return reg
     adv = jnp.mean(jax.nn.log_sigmoid(-logit_fake))  # log(1 - D), stable
     return chi * adv + (1.0 - chi) * reg
+
+
+def _weighted_mean(x: Array, weight: Array | None) -> Array:
+    if weight is None:
+        return jnp.mean(x)
+    return jnp.sum(weight * x) / jnp.sum(weight)
+
+
+def turn_weights(angle: tuple[int, int, int, float] | None, cfg: DynamicsConfig, s: Array,
+                 s1: Array) -> Array | None:
+    """Per-transition regression weights of ``DynamicsConfig.turn_weight``: ``[...]`` from
+    ``s, s1 [..., n]``, ``turn_weight`` where the hinge of ``angle`` turns by more than
+    ``turn_threshold`` rad (``|wrap(θ1 - θ)|``), 1 elsewhere; None (eq. 3's plain mean) when
+    ``turn_weight == 1`` or without a hinge."""
+    if angle is None or cfg.turn_weight == 1.0:
+        return None
+    ic, is_ = angle[0], angle[1]
+    dth = jnp.arctan2(s1[..., is_], s1[..., ic]) - jnp.arctan2(s[..., is_], s[..., ic])
+    turning = jnp.abs(jnp.arctan2(jnp.sin(dth), jnp.cos(dth))) > cfg.turn_threshold
+    return jax.lax.stop_gradient(jnp.where(turning, cfg.turn_weight, 1.0))
 
 
 def discriminator_objective(logit_real: Array, logit_fake: Array) -> Array:
@@ -163,7 +189,8 @@ def _disc_logit(disc_def: PolarNet, disc_p: Any, norm: Normalizer, s_next: Array
 
 def rollout_regression(gen_p: Any, norm: Normalizer, gen_def: PolarNet, s0: Array, a: Array,
                        s1: Array, valid: Array,
-                       angle: tuple[int, int, int, float] | None = None) -> Array:
+                       angle: tuple[int, int, int, float] | None = None,
+                       weight: Array | None = None) -> Array:
     """Eq. 3's regression term along one member's open-loop rollout (module doc).
 
     ``s0 [B, n]`` the windows' first states, ``a [B, K, m]`` their actions, ``s1 [B, K, n]``
@@ -173,7 +200,8 @@ def rollout_regression(gen_p: Any, norm: Normalizer, gen_def: PolarNet, s0: Arra
     normalised-``Δs`` units per step of drift, so a rollout that drifts steadily weighs every
     step alike (without the ``1/(k+1)²`` the last steps dominate, the more so in dimensions
     whose ``Δs`` varies little, e.g. the angle-prior residual). With ``K = 1`` it is the
-    one-step term.
+    one-step term. ``weight [B, K]`` (``turn_weights`` of the real transitions) weighs each
+    ``(b, k)`` in that mean beside the mask.
     """
 
     def step(s_hat, xs):
@@ -189,7 +217,7 @@ def rollout_regression(gen_p: Any, norm: Normalizer, gen_def: PolarNet, s0: Arra
     s1 = jnp.where(valid[..., None] > 0, s1, s0[:, None])
     _, err = jax.lax.scan(step, s0, (jnp.swapaxes(a, 0, 1), jnp.swapaxes(s1, 0, 1)))
     err = err / (jnp.arange(1.0, k + 1.0)[:, None] ** 2)  # per step of drift
-    w = valid.T  # [K, B]
+    w = valid.T if weight is None else valid.T * weight.T  # [K, B]
     return jnp.sum(jnp.where(w > 0, err, 0.0) * w) / jnp.maximum(jnp.sum(w), 1.0)
 
 
@@ -219,15 +247,17 @@ def generator_loss(gen_p: Any, disc_p: Any, batch: tuple[Array, ...], norm: Norm
     else:
         logit_fake = _disc_logit(disc_def, disc_p, norm, s_hat, s, a0,
                                  cfg.conditional_discriminator)
-    reg = jnp.mean((dn_true - dn_pred) ** 2)
+    w0 = turn_weights(angle, cfg, s, s10)
+    reg = _weighted_mean(jnp.mean((dn_true - dn_pred) ** 2, -1), w0)
     if windows:
-        rollout = rollout_regression(gen_p, norm, gen_def, s, a, s1, batch[3], angle)
+        rollout = rollout_regression(gen_p, norm, gen_def, s, a, s1, batch[3], angle,
+                                     turn_weights(angle, cfg, batch[0], s1))
         # eq. 3 with the rollout term in place of the one-step one
-        loss = generator_objective(logit_fake, dn_pred, dn_true, cfg.chi) + (
+        loss = generator_objective(logit_fake, dn_pred, dn_true, cfg.chi, w0) + (
             1.0 - cfg.chi) * (rollout - reg)
     else:
         rollout = reg
-        loss = generator_objective(logit_fake, dn_pred, dn_true, cfg.chi)
+        loss = generator_objective(logit_fake, dn_pred, dn_true, cfg.chi, w0)
     aux = {"reg_loss": reg, "rollout_loss": rollout, "s_hat": s_hat}
     return loss, aux
 
