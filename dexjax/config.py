@@ -94,6 +94,13 @@ class DynamicsConfig:
     turn_threshold: float = 1e-3
     """Rotation (rad a control step) beyond which a transition counts as turning
     (``turn_weight``)."""
+    turn_signal: str = "rotation"
+    """What ``turn_threshold`` is compared with: ``"rotation"``, the pointer's turn
+    ``|wrap(θ' - θ)|``, or ``"kick"``, its turn beyond the constant-velocity step, ``|wrap(θ' -
+    θ) - θ̇ dt|`` (the angle prior's target, ``encode_delta``): nonzero where a force acts on
+    the pointer. Session 37 measured, on one seed's real buffer, the rows where the simulator's
+    pointer angle depends on the action (10%): rotation > 1e-3 marks 39% of the rows and finds
+    95% of them (precision 0.24), kick > 3e-3 marks 14% and finds 68% (precision 0.47)."""
     rollout_steps: int = 1
     """Transitions per training window: 1 is eq. 3's one-step fit; K > 1 fits the regression
     term along the member's own K-step open-loop rollout on windows of real data (not in the
@@ -538,6 +545,7 @@ class Config:
                              f"({d.rollout_steps * t.num_envs})")
         _positive("dynamics.turn_weight", d.turn_weight)
         _nonnegative("dynamics.turn_threshold", d.turn_threshold)
+        _choice("dynamics.turn_signal", d.turn_signal, ("rotation", "kick"))
         if d.turn_weight != 1.0 and not d.angle_prior:
             raise ValueError("dynamics.turn_weight weights the pointer's turning transitions "
                              "and needs dynamics.angle_prior=True (which locates the hinge), "

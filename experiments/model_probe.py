@@ -22,6 +22,8 @@ a step) and where it is at rest. Models compared (every one an ensemble of
   ``fresh_angle_chi0`` 2x / 4x / 8x wider (does model capacity close the pointer's gap?);
 - ``fresh_angle_chi0_turn4`` / ``fresh_angle_chi0_turn16``: ``fresh_angle_chi0`` with the
   turning transitions weighted 4x / 16x in the regression (``dynamics.turn_weight``);
+  ``..._kick4`` / ``..._kick16`` the same for the transitions whose rotation beyond the
+  constant-velocity step exceeds 3e-3 rad (``dynamics.turn_signal = "kick"``);
 - ``fresh_angle_chi0_r5`` / ``fresh_angle_chi0_h256_r5``: the same trained on 5-step
   windows of the training rows (``dynamics.rollout_steps = 5``, the multi-step regression);
 - ``const_velocity`` (pointer only, no learning): the hand blocks unchanged and the pointer
@@ -91,6 +93,10 @@ FRESH = {
     "fresh_angle_chi0_h512": ({"chi": 0.0, "hidden_size": 512}, True, "chi0"),
     "fresh_angle_chi0_turn4": ({"chi": 0.0, "turn_weight": 4.0}, True, "chi0"),
     "fresh_angle_chi0_turn16": ({"chi": 0.0, "turn_weight": 16.0}, True, "chi0"),
+    "fresh_angle_chi0_kick4": ({"chi": 0.0, "turn_weight": 4.0, "turn_signal": "kick",
+                                "turn_threshold": 3e-3}, True, "chi0"),
+    "fresh_angle_chi0_kick16": ({"chi": 0.0, "turn_weight": 16.0, "turn_signal": "kick",
+                                 "turn_threshold": 3e-3}, True, "chi0"),
     "fresh_angle_chi0_r5": ({"chi": 0.0, "rollout_steps": 5}, True, "chi0"),
     "fresh_angle_chi0_h256_r5": ({"chi": 0.0, "hidden_size": 256, "rollout_steps": 5}, True,
                                  "chi0"),

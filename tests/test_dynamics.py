@@ -527,6 +527,15 @@ def test_turn_weight_is_a_weighted_eq3_mean():
     want = np.where(turned > thr, w, 1.0)
     assert 0 < (want == w).mean() < 1  # both kinds of rows present
     np.testing.assert_array_equal(gan.turn_weights(HINGE, cfg, s, s1), want)
+    # "kick": the turn beyond the constant-velocity step (the angle prior's target), here
+    # 0.2 (v' - v) by construction of hinge_step
+    kick = np.abs(np.angle(np.exp(1j * (th1 - th0))) - 0.2 * np.asarray(s[..., 3]))
+    np.testing.assert_allclose(kick, 0.2 * np.abs(np.asarray(s1[..., 3] - s[..., 3])),
+                               atol=1e-5)
+    want_kick = np.where(kick > thr / 4, w, 1.0)
+    assert (want_kick != want).any() and 0 < (want_kick == w).mean() < 1
+    kcfg = dataclasses.replace(cfg, turn_signal="kick", turn_threshold=thr / 4)
+    np.testing.assert_array_equal(gan.turn_weights(HINGE, kcfg, s, s1), want_kick)
     assert gan.turn_weights(None, cfg, s, s1) is None
     assert gan.turn_weights(HINGE, dataclasses.replace(cfg, turn_weight=1.0), s, s1) is None
 
@@ -572,5 +581,7 @@ def test_turn_weight_is_a_weighted_eq3_mean():
     for bad in (0.0, -1.0, float("nan")):
         with pytest.raises(ValueError, match="dynamics.turn_weight must be > 0"):
             Config().replace(**ptr, **{"dynamics.turn_weight": bad}).validate()
+    with pytest.raises(ValueError, match="dynamics.turn_signal"):
+        Config().replace(**ptr, **{"dynamics.turn_signal": "spin"}).validate()
     with pytest.raises(ValueError, match="dynamics.turn_threshold"):
         Config().replace(**ptr, **{"dynamics.turn_threshold": -1e-3}).validate()

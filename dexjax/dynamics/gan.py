@@ -161,13 +161,17 @@ def turn_weights(angle: tuple[int, int, int, float] | None, cfg: DynamicsConfig,
                  s1: Array) -> Array | None:
     """Per-transition regression weights of ``DynamicsConfig.turn_weight``: ``[...]`` from
     ``s, s1 [..., n]``, ``turn_weight`` where the hinge of ``angle`` turns by more than
-    ``turn_threshold`` rad (``|wrap(θ1 - θ)|``), 1 elsewhere; None (eq. 3's plain mean) when
-    ``turn_weight == 1`` or without a hinge."""
+    ``turn_threshold`` rad (``turn_signal``: ``|wrap(θ1 - θ)|``, or ``|wrap(θ1 - θ) - k v|``
+    for ``"kick"``), 1 elsewhere; None (eq. 3's plain mean) when ``turn_weight == 1`` or
+    without a hinge."""
     if angle is None or cfg.turn_weight == 1.0:
         return None
-    ic, is_ = angle[0], angle[1]
+    ic, is_, iv, k = angle
     dth = jnp.arctan2(s1[..., is_], s1[..., ic]) - jnp.arctan2(s[..., is_], s[..., ic])
-    turning = jnp.abs(jnp.arctan2(jnp.sin(dth), jnp.cos(dth))) > cfg.turn_threshold
+    dth = jnp.arctan2(jnp.sin(dth), jnp.cos(dth))
+    if cfg.turn_signal == "kick":
+        dth = dth - k * s[..., iv]
+    turning = jnp.abs(dth) > cfg.turn_threshold
     return jax.lax.stop_gradient(jnp.where(turning, cfg.turn_weight, 1.0))
 
 
