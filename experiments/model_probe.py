@@ -251,6 +251,35 @@ def sensitivity_row(g: jax.Array, ref: jax.Array, floor: float = 1e-3) -> dict[s
             "cos": float(np.median(cos))}
 
 
+PROXIES = (("rotation", 1e-3), ("kick", 1e-3), ("kick", 3e-3), ("kick", 1e-2))
+"""``(dynamics.turn_signal, turn_threshold)`` pairs scored by ``proxy_rows``."""
+
+
+def proxy_rows(ref: jax.Array, s: jax.Array, s1: jax.Array,
+               angle: tuple[int, int, int, float], floor: float = 1e-3,
+               proxies=PROXIES) -> list[dict]:
+    """How well ``dynamics.turn_weight``'s marks (``gan.turn_weights``, one row per
+    ``(turn_signal, turn_threshold)`` of ``proxies``) find the transitions ``s -> s1 [R, n]``
+    whose simulator gradient ``ref [R, ...]`` has norm above ``floor`` (the fingers can turn
+    the pointer): ``marked`` the fraction of rows marked, ``precision`` the fraction of marked
+    rows that are such, ``recall`` the fraction of such rows marked (NaN with none)."""
+    from dexjax.config import DynamicsConfig
+    from dexjax.dynamics import gan
+
+    ref = np.asarray(ref).reshape(len(ref), -1)
+    touch = np.linalg.norm(ref, axis=1) > floor
+    out = []
+    for signal, thr in proxies:
+        cfg = DynamicsConfig(turn_weight=2.0, turn_signal=signal, turn_threshold=thr)
+        mark = np.asarray(gan.turn_weights(angle, cfg, s, s1)) == 2.0
+        both = float((mark & touch).sum())
+        out.append({"signal": signal, "threshold": thr, "n": len(ref),
+                    "touch": float(touch.mean()), "marked": float(mark.mean()),
+                    "precision": both / mark.sum() if mark.any() else np.nan,
+                    "recall": both / touch.sum() if touch.any() else np.nan})
+    return out
+
+
 def train_model(state, data: tuple, updates: int, batch_size: int, key: jax.Array,
                 valid: jax.Array | None = None):
     """``updates`` ensemble updates (``dexjax.dynamics.update``) on batches drawn from
@@ -294,9 +323,9 @@ def load_run(run: Path):
 
 
 def probe_seed(cfg, env, seed_state, args, key: jax.Array
-               ) -> tuple[list[dict], list[dict], list[dict]]:
-    """The rows of ``probe.csv``, ``drift.csv`` and ``sensitivity.csv`` for one seed's
-    ``SeedState``."""
+               ) -> tuple[list[dict], list[dict], list[dict], list[dict]]:
+    """The rows of ``probe.csv``, ``drift.csv``, ``sensitivity.csv`` and ``proxy.csv`` for
+    one seed's ``SeedState``."""
     from dexjax import dynamics as dyn
     from dexjax import replay
     from dexjax.envs import hand as H
@@ -377,7 +406,7 @@ def probe_seed(cfg, env, seed_state, args, key: jax.Array
             end = open_loop_end(step, d.s[w_ho[:, 0]], d.action[w_ho])
             drift.append({"model": name, "horizon": horizon, "windows": len(w_ho),
                           **drift_row(end, real_end, blocks)})
-    sens = []
+    sens, proxy = [], []
     if (args.sensitivity or args.sensitivity_windows) and "pointer" in blocks:
         sl = blocks["pointer"]
         steps.pop("no_change", None)
@@ -386,6 +415,7 @@ def probe_seed(cfg, env, seed_state, args, key: jax.Array
             n_row = min(args.sensitivity, len(ho))
             r_idx = np.linspace(0, len(ho) - 1, n_row).round().astype(np.int64)
             scopes["step"] = (s_ho[r_idx], a_ho[r_idx][:, None])
+            s1_step = s1_ho[r_idx]
         if args.sensitivity_windows and len(w_ho):
             w_idx = np.linspace(0, len(w_ho) - 1, min(args.sensitivity_windows, len(w_ho)))
             w_sel = w_ho[w_idx.round().astype(np.int64)]
@@ -396,12 +426,14 @@ def probe_seed(cfg, env, seed_state, args, key: jax.Array
             ref = jax.block_until_ready(end_angle_grad(true_step, s0, a, sl))
             print(f"[probe] simulator's {scope} gradients: {time.perf_counter() - t0:.1f} s",
                   flush=True)
+            if scope == "step":
+                proxy = proxy_rows(ref, s0, s1_step, env.model_angle)
             for name, step in steps.items():
                 sens.append({"model": name, "scope": scope, "horizon": a.shape[1],
                              "n": len(s0), **sensitivity_row(end_angle_grad(step, s0, a, sl),
                                                             ref)})
             print(f"[probe] sensitivity {scope}: {time.perf_counter() - t0:.1f} s", flush=True)
-    return rows, drift, sens
+    return rows, drift, sens, proxy
 
 
 SENS_KEYS = ("rows", "grad_norm", "ref_norm", "gain", "cos")
@@ -418,7 +450,7 @@ def median_table(rows: list[dict], keys) -> list[str]:
 
 
 def write(rows: list[dict], out: Path, meta: dict, drift: list[dict] = (),
-          sens: list[dict] = ()) -> None:
+          sens: list[dict] = (), proxy: list[dict] = ()) -> None:
     out.mkdir(parents=True, exist_ok=True)
     dkeys = ["seed", "model", "horizon", "windows", "finite", "state_gap", "pointer_angle_gap"]
     with open(out / "drift.csv", "w", newline="") as f:
@@ -465,6 +497,21 @@ def write(rows: list[dict], out: Path, meta: dict, drift: list[dict] = (),
                   "where that is not ~0 (`rows`: their fraction). `gain` = |model| / |sim|, "
                   "`cos`: cosine to the simulator's gradient (medians; seed medians).", "",
                   *median_table(sub, SENS_KEYS), ""]
+    if proxy:
+        pk = ("marked", "precision", "recall")
+        with open(out / "proxy.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=["seed", "signal", "threshold", "n", "touch", *pk])
+            w.writeheader()
+            w.writerows(proxy)
+        named = [{**r, "model": f"{r['signal']} > {r['threshold']:g}"} for r in proxy]
+        lines += [f"## Which transitions does `dynamics.turn_weight` mark? ({proxy[0]['n']} "
+                  "held-out rows a seed)", "",
+                  "Rows marked by each `dynamics.turn_signal` > `turn_threshold` (rad), against "
+                  "the rows where the simulator's one-step action gradient of the pointer angle "
+                  f"is not ~0 ({np.median([r['touch'] for r in proxy]):.1%} of rows, seed "
+                  "median): `precision` the fraction of marked rows that are such, `recall` "
+                  "the fraction of such rows marked (seed medians).", "",
+                  *median_table(named, pk), ""]
     (out / "probe.md").write_text("\n".join(lines))
     (out / "meta.json").write_text(json.dumps(meta, indent=1))
 
@@ -475,10 +522,12 @@ def main(argv=None):
     args = parse(argv)
     run, out = Path(args.run), Path(args.out)
     cfg, env, state = load_run(run)
-    rows, drift, sens = [], [], []
+    rows, drift, sens, proxy = [], [], [], []
     for i in range(min(args.seeds, cfg.train.num_seeds)):
         ss = unstack_seed(state.seeds, i) if cfg.train.num_seeds > 1 else state.seeds
-        r_i, d_i, s_i = probe_seed(cfg, env, ss, args, jax.random.fold_in(jax.random.key(0), i))
+        r_i, d_i, s_i, p_i = probe_seed(cfg, env, ss, args,
+                                        jax.random.fold_in(jax.random.key(0), i))
+        proxy += [{"seed": i, **r} for r in p_i]
         rows += [{"seed": i, **r} for r in r_i]
         drift += [{"seed": i, **r} for r in d_i]
         sens += [{"seed": i, **r} for r in s_i]
@@ -488,7 +537,7 @@ def main(argv=None):
             "horizon": args.horizon or cfg.planner.horizon, "sensitivity": args.sensitivity,
             "sensitivity_windows": args.sensitivity_windows,
             "env_steps": int(state.env_steps), "argv": list(argv) if argv else None}
-    write(rows, out, meta, drift, sens)
+    write(rows, out, meta, drift, sens, proxy)
     print((out / "probe.md").read_text())
     return rows
 

@@ -149,6 +149,9 @@ def test_compare_and_report_tiny(tmp_path, oracle_cache):
         (m, s) for m in model_probe.MODELS for s in ("step", "window")}
     assert "Action sensitivity of the pointer angle, window" in (
         tmp_path / "probe" / "probe.md").read_text()
+    proxy = list(csv.DictReader(open(tmp_path / "probe" / "proxy.csv")))
+    assert [(r["signal"], float(r["threshold"])) for r in proxy] == list(model_probe.PROXIES)
+    assert "turn_weight` mark" in (tmp_path / "probe" / "probe.md").read_text()
 
 
 def test_model_probe_const_velocity_and_relative_errors():
@@ -282,6 +285,36 @@ def test_model_probe_sensitivity_of_a_pointer_turned_by_the_first_action():
     s0 = s0.at[:, 0].set(jnp.array([0.5, -1.0, 2.0]))
     np.testing.assert_allclose(model_probe.end_angle_grad(bent, s0, a, sl, chunk=5),
                                jax.vmap(direct)(s0, a), rtol=1e-4, atol=1e-6)
+
+
+def test_model_probe_proxy_rows_score_the_turn_marks():
+    # Four pointer transitions at rest speed 0: turns of 0, 2e-3, 5e-3, 0.05 rad, the
+    # simulator's gradient nonzero on the last two only. rotation > 1e-3 marks the last three
+    # (precision 2/3, recall 1), kick > 1e-2 only the last (precision 1, recall 1/2); with the
+    # pointer spinning at the constant-velocity step, rotation marks it and kick does not.
+    import jax.numpy as jnp
+
+    from dexjax.envs import hand as H
+    from experiments import model_probe
+
+    sl = H.S_POINTER
+    ic, is_, iv = sl.start, sl.start + 1, sl.start + 2
+    angle = (ic, is_, iv, 0.2)
+    th1 = jnp.array([0.0, 2e-3, 5e-3, 0.05])
+    s = jnp.zeros((4, sl.stop)).at[:, ic].set(1.0)
+    s1 = s.at[:, ic].set(jnp.cos(th1)).at[:, is_].set(jnp.sin(th1))
+    ref = jnp.array([[0.0, 0.0], [1e-4, 0.0], [0.0, 0.3], [0.2, 0.1]])
+    rows = {(r["signal"], r["threshold"]): r for r in model_probe.proxy_rows(ref, s, s1, angle)}
+    r = rows[("rotation", 1e-3)]
+    assert r["touch"] == 0.5 and r["marked"] == 0.75
+    assert abs(r["precision"] - 2 / 3) < 1e-9 and r["recall"] == 1.0
+    r = rows[("kick", 1e-2)]
+    assert r["marked"] == 0.25 and r["precision"] == 1.0 and r["recall"] == 0.5
+    spin = s.at[:, iv].set(th1 / 0.2)  # the whole turn is the constant-velocity step
+    rows = {(r["signal"], r["threshold"]): r for r in model_probe.proxy_rows(ref, spin, s1,
+                                                                              angle)}
+    assert rows[("rotation", 1e-3)]["marked"] == 0.75
+    assert rows[("kick", 1e-3)]["marked"] == 0.0 and np.isnan(rows[("kick", 1e-3)]["precision"])
 
 
 @pytest.mark.slow
