@@ -98,9 +98,10 @@ class DynamicsConfig:
     """What ``turn_threshold`` is compared with: ``"rotation"``, the pointer's turn
     ``|wrap(θ' - θ)|``, or ``"kick"``, its turn beyond the constant-velocity step, ``|wrap(θ' -
     θ) - θ̇ dt|`` (the angle prior's target, ``encode_delta``): nonzero where a force acts on
-    the pointer. Session 37 measured, on one seed's real buffer, the rows where the simulator's
-    pointer angle depends on the action (10%): rotation > 1e-3 marks 39% of the rows and finds
-    95% of them (precision 0.24), kick > 3e-3 marks 14% and finds 68% (precision 0.47)."""
+    the pointer. Against the held-out rows where the simulator's pointer angle depends on the
+    action (22%; ``experiments/results/probe-cpu-pointer-100k-turn-proxy``, 3 seeds):
+    rotation > 1e-3 marks 52% of the rows and finds 98% of those (precision 0.45), kick > 3e-3
+    marks 20% and finds 58% (precision 0.65)."""
     rollout_steps: int = 1
     """Transitions per training window: 1 is eq. 3's one-step fit; K > 1 fits the regression
     term along the member's own K-step open-loop rollout on windows of real data (not in the
