@@ -166,11 +166,10 @@ def turn_weights(angle: tuple[int, int, int, float] | None, cfg: DynamicsConfig,
     without a hinge."""
     if angle is None or cfg.turn_weight == 1.0:
         return None
-    ic, is_, iv, k = angle
-    dth = jnp.arctan2(s1[..., is_], s1[..., ic]) - jnp.arctan2(s[..., is_], s[..., ic])
-    dth = jnp.arctan2(jnp.sin(dth), jnp.cos(dth))
-    if cfg.turn_signal == "kick":
-        dth = dth - k * s[..., iv]
+    ic, _, iv, k = angle
+    dth = encode_delta(angle, s, s1)[..., ic]  # the kick, wrap(θ1 - θ) - k v
+    if cfg.turn_signal == "rotation":
+        dth = dth + k * s[..., iv]
     turning = jnp.abs(dth) > cfg.turn_threshold
     return jax.lax.stop_gradient(jnp.where(turning, cfg.turn_weight, 1.0))
 
