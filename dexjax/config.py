@@ -94,6 +94,22 @@ class DynamicsConfig:
     turn_threshold: float = 1e-3
     """Rotation (rad a control step) beyond which a transition counts as turning
     (``turn_weight``)."""
+    turn_weight_final: float = 1.0
+    """Pointer only: the weight ``turn_weight`` decays to, linearly over
+    ``turn_weight_decay_steps`` model updates from update ``turn_weight_decay_begin`` on
+    (``optax.linear_schedule`` of ``DynamicsState.step``; ``gan.turn_weight_at``). Unused
+    while ``turn_weight_decay_steps == 0`` (a constant ``turn_weight``). Not in the paper:
+    issue 7 found 16x weighting faster to every return threshold but with a lower final
+    return; annealing it back to 1 (eq. 3) aims to keep the first and undo the second."""
+    turn_weight_decay_begin: int = 0
+    """Model updates (``DynamicsState.step``) before ``turn_weight`` starts decaying. The
+    ensemble takes ``train.model_updates_per_round`` updates every
+    ``train.model_update_every`` train steps after the warm-up, i.e.
+    ``model_updates_per_round / (model_update_every * num_envs)`` a env step (the CPU
+    budget's 20 / (50 * 16): one update per 40 env steps)."""
+    turn_weight_decay_steps: int = 0
+    """Model updates over which ``turn_weight`` moves linearly to ``turn_weight_final``;
+    0 (default) keeps ``turn_weight`` constant."""
     turn_signal: str = "rotation"
     """What ``turn_threshold`` is compared with: ``"rotation"``, the pointer's turn
     ``|wrap(θ' - θ)|``, or ``"kick"``, its turn beyond the constant-velocity step, ``|wrap(θ' -
@@ -547,7 +563,22 @@ class Config:
         _positive("dynamics.turn_weight", d.turn_weight)
         _nonnegative("dynamics.turn_threshold", d.turn_threshold)
         _choice("dynamics.turn_signal", d.turn_signal, ("rotation", "kick"))
-        if d.turn_weight != 1.0 and not d.angle_prior:
+        _positive("dynamics.turn_weight_final", d.turn_weight_final)
+        _nonnegative("dynamics.turn_weight_decay_begin", d.turn_weight_decay_begin)
+        _nonnegative("dynamics.turn_weight_decay_steps", d.turn_weight_decay_steps)
+        if d.turn_weight_decay_steps == 0 and (d.turn_weight_final != 1.0
+                                               or d.turn_weight_decay_begin != 0):
+            raise ValueError("dynamics.turn_weight_final and dynamics.turn_weight_decay_begin "
+                             "schedule the turn weight and need "
+                             "dynamics.turn_weight_decay_steps > 0, got "
+                             f"turn_weight_final={d.turn_weight_final!r}, "
+                             f"turn_weight_decay_begin={d.turn_weight_decay_begin!r}, "
+                             "turn_weight_decay_steps=0")
+        if d.turn_weight_decay_steps > 0 and d.turn_weight == d.turn_weight_final:
+            raise ValueError("dynamics.turn_weight_decay_steps > 0 decays nothing: "
+                             f"turn_weight == turn_weight_final == {d.turn_weight!r}")
+        if ((d.turn_weight != 1.0 or d.turn_weight_decay_steps > 0)
+                and not d.angle_prior):
             raise ValueError("dynamics.turn_weight weights the pointer's turning transitions "
                              "and needs dynamics.angle_prior=True (which locates the hinge), "
                              f"got turn_weight={d.turn_weight!r}, angle_prior=False")

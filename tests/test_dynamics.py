@@ -585,3 +585,65 @@ def test_turn_weight_is_a_weighted_eq3_mean():
         Config().replace(**ptr, **{"dynamics.turn_signal": "spin"}).validate()
     with pytest.raises(ValueError, match="dynamics.turn_threshold"):
         Config().replace(**ptr, **{"dynamics.turn_threshold": -1e-3}).validate()
+
+
+def test_turn_weight_schedule_holds_then_decays_linearly():
+    # turn_weight_at: 16 until update 10, then linear to 1 over 30 updates, 1 after (hand
+    # values); turn_weights and generator_loss follow it; dyn.update reads state.step, so a
+    # state past the decay trains exactly as the constant w = 1 one and unlike w = 16.
+    sched = dataclasses.replace(CFG, chi=0.0, turn_weight=16.0, turn_threshold=0.05,
+                                turn_weight_final=1.0, turn_weight_decay_begin=10,
+                                turn_weight_decay_steps=30)
+    for step, want in ((0, 16.0), (10, 16.0), (16, 13.0), (25, 8.5), (40, 1.0), (99, 1.0)):
+        np.testing.assert_allclose(gan.turn_weight_at(sched, jnp.int32(step)), want,
+                                   rtol=1e-6)
+    assert gan.turn_weight_at(sched) == 16.0  # no step: the initial weight
+    assert gan.turn_weight_at(dataclasses.replace(CFG, turn_weight=4.0), 7) == 4.0
+    up = dataclasses.replace(sched, turn_weight=1.0, turn_weight_final=9.0)  # ramps up too
+    np.testing.assert_allclose(gan.turn_weight_at(up, 25), 5.0, rtol=1e-6)
+    assert gan.turn_weights(HINGE, up, *_hinge_windows(jax.random.key(3), 4, 1)[::2]) \
+        is not None  # w = 1 now but not throughout
+
+    s, a, s1 = (x[:, 0] for x in _hinge_windows(jax.random.key(12), 64, 1))
+    marked = np.asarray(gan.turn_weights(HINGE, sched, s, s1)) == 16.0
+    assert 0 < marked.mean() < 1
+    np.testing.assert_allclose(gan.turn_weights(HINGE, sched, s, s1, 25),
+                               np.where(marked, 8.5, 1.0), rtol=1e-6)
+    state = dyn.init(jax.random.key(0), sched, N, M, HINGE)
+    data = Transition(obs=s, action=a, reward=s[:, 0], next_obs=s1, terminated=s[:, 0],
+                      truncated=s[:, 0], s=s, next_s=s1, goal=s[:, :1], conf=s[:, 0])
+    past = state.replace(step=jnp.int32(50))
+    const = {w: past.replace(cfg=dataclasses.replace(sched, turn_weight=w,
+                                                     turn_weight_final=1.0,
+                                                     turn_weight_decay_begin=0,
+                                                     turn_weight_decay_steps=0))
+             for w in (1.0, 16.0)}
+    key = jax.random.key(5)
+    gen = lambda st: jax.tree.leaves(dyn.update(st, data, key)[0].params.gen)  # noqa: E731
+    for x, y in zip(gen(past), gen(const[1.0])):
+        np.testing.assert_array_equal(x, y)
+    assert any(not np.array_equal(x, y) for x, y in zip(gen(past), gen(const[16.0])))
+    for x, y in zip(gen(state), gen(state.replace(cfg=const[16.0].cfg))):  # step 0: 16
+        np.testing.assert_array_equal(x, y)
+
+    from dexjax.config import Config
+
+    ptr = {"env.task": "pointer", "dynamics.angle_prior": True,
+           "dynamics.turn_weight": 16.0}
+    Config().replace(**ptr, **{"dynamics.turn_weight_decay_steps": 100,
+                               "dynamics.turn_weight_decay_begin": 50}).validate()
+    with pytest.raises(ValueError, match="need dynamics.turn_weight_decay_steps > 0"):
+        Config().replace(**ptr, **{"dynamics.turn_weight_final": 2.0}).validate()
+    with pytest.raises(ValueError, match="need dynamics.turn_weight_decay_steps > 0"):
+        Config().replace(**ptr, **{"dynamics.turn_weight_decay_begin": 5}).validate()
+    with pytest.raises(ValueError, match="decays nothing"):
+        Config().replace(**ptr, **{"dynamics.turn_weight_decay_steps": 10,
+                                   "dynamics.turn_weight_final": 16.0}).validate()
+    with pytest.raises(ValueError, match="dynamics.turn_weight_final must be > 0"):
+        Config().replace(**ptr, **{"dynamics.turn_weight_decay_steps": 10,
+                                   "dynamics.turn_weight_final": 0.0}).validate()
+    with pytest.raises(ValueError, match="dynamics.turn_weight_decay_steps must be >= 0"):
+        Config().replace(**ptr, **{"dynamics.turn_weight_decay_steps": -1}).validate()
+    with pytest.raises(ValueError, match="needs dynamics.angle_prior"):
+        Config().replace(**{"env.task": "pointer", "dynamics.turn_weight_decay_steps": 10,
+                            "dynamics.turn_weight_final": 4.0}).validate()

@@ -39,7 +39,9 @@ open loop; a one-step fit leaves that drift untrained (issue 7's probe on the po
 
 Turn weighting (``DynamicsConfig.turn_weight = w != 1``, pointer with ``angle_prior``, not in
 the paper): every regression mean above becomes a weighted mean, the transitions in which the
-pointer turns by more than ``turn_threshold`` weighing ``w`` and the rest 1 (``turn_weights``).
+pointer turns by more than ``turn_threshold`` weighing ``w`` and the rest 1 (``turn_weights``);
+``w`` may follow a schedule of the model updates (``turn_weight_at``: hold, then linear to
+``turn_weight_final``).
 """
 
 from __future__ import annotations
@@ -157,21 +159,33 @@ def _weighted_mean(x: Array, weight: Array | None) -> Array:
     return jnp.sum(weight * x) / jnp.sum(weight)
 
 
+def turn_weight_at(cfg: DynamicsConfig, step: Array | int | None = None) -> Array | float:
+    """The turn weight after ``step`` model updates (``DynamicsState.step``, ``[]`` int):
+    ``turn_weight`` until ``turn_weight_decay_begin``, then linear to ``turn_weight_final``
+    over ``turn_weight_decay_steps`` updates, constant after (``optax.linear_schedule``).
+    ``turn_weight`` itself when the schedule is off (``turn_weight_decay_steps == 0``) or
+    ``step`` is None."""
+    if cfg.turn_weight_decay_steps == 0 or step is None:
+        return cfg.turn_weight
+    return optax.linear_schedule(cfg.turn_weight, cfg.turn_weight_final,
+                                 cfg.turn_weight_decay_steps, cfg.turn_weight_decay_begin)(step)
+
+
 def turn_weights(angle: tuple[int, int, int, float] | None, cfg: DynamicsConfig, s: Array,
-                 s1: Array) -> Array | None:
+                 s1: Array, step: Array | int | None = None) -> Array | None:
     """Per-transition regression weights of ``DynamicsConfig.turn_weight``: ``[...]`` from
-    ``s, s1 [..., n]``, ``turn_weight`` where the hinge of ``angle`` turns by more than
-    ``turn_threshold`` rad (``turn_signal``: ``|wrap(θ1 - θ)|``, or ``|wrap(θ1 - θ) - k v|``
-    for ``"kick"``), 1 elsewhere; None (eq. 3's plain mean) when ``turn_weight == 1`` or
-    without a hinge."""
-    if angle is None or cfg.turn_weight == 1.0:
+    ``s, s1 [..., n]``, ``turn_weight_at(cfg, step)`` where the hinge of ``angle`` turns by
+    more than ``turn_threshold`` rad (``turn_signal``: ``|wrap(θ1 - θ)|``, or ``|wrap(θ1 - θ)
+    - k v|`` for ``"kick"``), 1 elsewhere; None (eq. 3's plain mean) when the weight is 1
+    throughout (``turn_weight == 1`` and no schedule) or without a hinge."""
+    if angle is None or (cfg.turn_weight == 1.0 and cfg.turn_weight_decay_steps == 0):
         return None
     ic, _, iv, k = angle
     dth = encode_delta(angle, s, s1)[..., ic]  # the kick, wrap(θ1 - θ) - k v
     if cfg.turn_signal == "rotation":
         dth = dth + k * s[..., iv]
     turning = jnp.abs(dth) > cfg.turn_threshold
-    return jax.lax.stop_gradient(jnp.where(turning, cfg.turn_weight, 1.0))
+    return jax.lax.stop_gradient(jnp.where(turning, turn_weight_at(cfg, step), 1.0))
 
 
 def discriminator_objective(logit_real: Array, logit_fake: Array) -> Array:
@@ -226,13 +240,14 @@ def rollout_regression(gen_p: Any, norm: Normalizer, gen_def: PolarNet, s0: Arra
 
 def generator_loss(gen_p: Any, disc_p: Any, batch: tuple[Array, ...], norm: Normalizer,
                    gen_def: PolarNet, disc_def: PolarNet, cfg: DynamicsConfig,
-                   angle: tuple[int, int, int, float] | None = None
-                   ) -> tuple[Array, dict[str, Array]]:
+                   angle: tuple[int, int, int, float] | None = None,
+                   step: Array | int | None = None) -> tuple[Array, dict[str, Array]]:
     """Eq. 3 for one member. ``batch = (s [B, n], a [B, m], s_next [B, n])``, or windows
     ``(s [B, K, n], a [B, K, m], s_next [B, K, n], valid [B, K])`` for the multi-step
     regression (``rollout_regression``; the adversarial term on the first step); ``angle`` is
     ``DynamicsParams.angle`` (targets and ``s_hat`` through ``encode_delta`` /
-    ``decode_delta``).
+    ``decode_delta``); ``step`` the model updates so far (``DynamicsState.step``, for the
+    turn weight's schedule, ``turn_weight_at``).
 
     Returns ``(loss, aux)``; ``aux["s_hat"]`` is ``ŝ_{t+1} [B, n]`` (for the discriminator);
     ``aux["reg_loss"]`` the one-step regression term, ``aux["rollout_loss"]`` the multi-step
@@ -250,11 +265,11 @@ def generator_loss(gen_p: Any, disc_p: Any, batch: tuple[Array, ...], norm: Norm
     else:
         logit_fake = _disc_logit(disc_def, disc_p, norm, s_hat, s, a0,
                                  cfg.conditional_discriminator)
-    w0 = turn_weights(angle, cfg, s, s10)
+    w0 = turn_weights(angle, cfg, s, s10, step)
     reg = _weighted_mean(jnp.mean((dn_true - dn_pred) ** 2, -1), w0)
     if windows:
         rollout = rollout_regression(gen_p, norm, gen_def, s, a, s1, batch[3], angle,
-                                     turn_weights(angle, cfg, batch[0], s1))
+                                     turn_weights(angle, cfg, batch[0], s1, step))
         # eq. 3 with the rollout term in place of the one-step one
         loss = generator_objective(logit_fake, dn_pred, dn_true, cfg.chi, w0) + (
             1.0 - cfg.chi) * (rollout - reg)
@@ -291,7 +306,7 @@ def _member_step(state: DynamicsState, norm: Normalizer, data: tuple[Array, ...]
     idx = jax.random.randint(key, (cfg.batch_size,), 0, data[0].shape[0])
     mb = tuple(x[idx] for x in data)
     (g_loss, g_aux), g_grad = jax.value_and_grad(generator_loss, has_aux=True)(
-        gen_p, disc_p, mb, norm, gen_def, disc_def, cfg, state.params.angle)
+        gen_p, disc_p, mb, norm, gen_def, disc_def, cfg, state.params.angle, state.step)
     first = tuple(x[:, 0] for x in mb[:3]) if len(mb) == 4 else mb
     (d_loss, d_aux), d_grad = jax.value_and_grad(discriminator_loss, has_aux=True)(
         disc_p, g_aux["s_hat"], first, norm, disc_def, cfg)
