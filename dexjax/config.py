@@ -105,7 +105,7 @@ class DynamicsConfig:
     """Model updates (``DynamicsState.step``) before ``turn_weight`` starts decaying. The
     ensemble takes ``train.model_updates_per_round`` updates every
     ``train.model_update_every`` train steps after the warm-up, i.e.
-    ``model_updates_per_round / (model_update_every * num_envs)`` a env step (the CPU
+    ``model_updates_per_round / (model_update_every * num_envs)`` an env step (the CPU
     budget's 20 / (50 * 16): one update per 40 env steps)."""
     turn_weight_decay_steps: int = 0
     """Model updates over which ``turn_weight`` moves linearly to ``turn_weight_final``;
@@ -581,7 +581,8 @@ class Config:
                 and not d.angle_prior):
             raise ValueError("dynamics.turn_weight weights the pointer's turning transitions "
                              "and needs dynamics.angle_prior=True (which locates the hinge), "
-                             f"got turn_weight={d.turn_weight!r}, angle_prior=False")
+                             f"got turn_weight={d.turn_weight!r}, turn_weight_decay_steps="
+                             f"{d.turn_weight_decay_steps!r}, angle_prior=False")
         if d.angle_prior and e.task != "pointer":
             raise ValueError("dynamics.angle_prior models the pointer's hinge and needs "
                              f"env.task='pointer', got env.task={e.task!r}")
