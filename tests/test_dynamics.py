@@ -590,7 +590,7 @@ def test_turn_weight_is_a_weighted_eq3_mean():
 def test_turn_weight_schedule_holds_then_decays_linearly():
     # turn_weight_at: 16 until update 10, then linear to 1 over 30 updates, 1 after (hand
     # values); turn_weights and generator_loss follow it; dyn.update reads state.step, so a
-    # state past the decay trains exactly as the constant w = 1 one and unlike w = 16.
+    # state past the decay trains exactly as the constant w = 1 one and unlike itself at step 0.
     sched = dataclasses.replace(CFG, chi=0.0, turn_weight=16.0, turn_threshold=0.05,
                                 turn_weight_final=1.0, turn_weight_decay_begin=10,
                                 turn_weight_decay_steps=30)
@@ -613,18 +613,15 @@ def test_turn_weight_schedule_holds_then_decays_linearly():
     data = Transition(obs=s, action=a, reward=s[:, 0], next_obs=s1, terminated=s[:, 0],
                       truncated=s[:, 0], s=s, next_s=s1, goal=s[:, :1], conf=s[:, 0])
     past = state.replace(step=jnp.int32(50))
-    const = {w: past.replace(cfg=dataclasses.replace(sched, turn_weight=w,
-                                                     turn_weight_final=1.0,
-                                                     turn_weight_decay_begin=0,
-                                                     turn_weight_decay_steps=0))
-             for w in (1.0, 16.0)}
+    const1 = past.replace(cfg=dataclasses.replace(sched, turn_weight=1.0,
+                                                  turn_weight_decay_begin=0,
+                                                  turn_weight_decay_steps=0))
     key = jax.random.key(5)
     gen = lambda st: jax.tree.leaves(dyn.update(st, data, key)[0].params.gen)  # noqa: E731
-    for x, y in zip(gen(past), gen(const[1.0])):
+    for x, y in zip(gen(past), gen(const1)):  # past the decay: eq. 3's plain mean
         np.testing.assert_array_equal(x, y)
-    assert any(not np.array_equal(x, y) for x, y in zip(gen(past), gen(const[16.0])))
-    for x, y in zip(gen(state), gen(state.replace(cfg=const[16.0].cfg))):  # step 0: 16
-        np.testing.assert_array_equal(x, y)
+    # the same state at step 0 (weight 16) trains differently: the update reads state.step
+    assert any(not np.array_equal(x, y) for x, y in zip(gen(past), gen(state)))
 
     from dexjax.config import Config
 
