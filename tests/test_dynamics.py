@@ -589,7 +589,7 @@ def test_turn_weight_is_a_weighted_eq3_mean():
 
 def test_turn_weight_schedule_holds_then_decays_linearly():
     # turn_weight_at: 16 until update 10, then linear to 1 over 30 updates, 1 after (hand
-    # values); turn_weights and generator_loss follow it; dyn.update reads state.step, so a
+    # values); turn_weights follows it; dyn.update passes state.step to generator_loss, so a
     # state past the decay trains exactly as the constant w = 1 one and unlike itself at step 0.
     sched = dataclasses.replace(CFG, chi=0.0, turn_weight=16.0, turn_threshold=0.05,
                                 turn_weight_final=1.0, turn_weight_decay_begin=10,
