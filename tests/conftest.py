@@ -33,6 +33,9 @@ jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 # unless told `--no-loadscope-reorder` (the Makefile passes it): without it this order was
 # ignored and test_train.py still ran last (session 24: 771 s; per-file sums that run, 2-core
 # CPU: train 369 s, envs 247, planner 222, sac 168, dynamics 123, ppo 61, ddpg 35, bench 34).
+# Session 40 (fresh clone, 2-core CPU): per-file sums 1 194 s (train 404, dynamics 193,
+# planner 166, envs 163, sac 122, ppo 40), pytest 616 s: within 3% of the two-worker floor, so
+# splitting test_train.py would not help; only fewer or cheaper compiles would.
 _LONGEST_FIRST = ("test_train.py", "test_envs.py", "test_planner.py", "test_sac.py",
                   "test_dynamics.py", "test_ppo.py", "test_ddpg.py", "test_bench.py")
 
