@@ -274,6 +274,10 @@ def build(compare: Path, fig14: Path, out: Path, write: bool = True) -> str:
                   f"`{Path(s['study']).name}` (oracle {s['oracle_return']:.2f}, random "
                   f"{s['random_return']:.2f})" for s in sources)
               + ". Raw returns are not pooled (n/a)."] if sources else []),
+           *([f"- **Held crossings**: a level counts as reached at the first of "
+              f"{meta['hold']} consecutive evaluations at or above it (`pool --hold "
+              f"{meta['hold']}`), a stricter reading than the paper's first touch; the step "
+              "columns and the target check below use it."] if meta.get("hold", 1) > 1 else []),
            f"- Budget `{budget}`: {meta.get('seeds')} seeds per method, "
            f"{meta.get('env_steps')} env steps per method and seed, evaluation every "
            f"{meta.get('eval_interval')} env steps (deterministic policy, fixed goals shared by "

@@ -79,23 +79,37 @@ def stratified_bootstrap_ci(scores, stat: Stat = iqm, reps: int = 2000, size: fl
     return float(point), float(lo), float(hi)
 
 
-def first_crossing(steps, curve, threshold: float) -> np.ndarray:
-    """First env step at which a curve reaches ``threshold`` (``curve >= threshold``).
+def first_crossing(steps, curve, threshold: float, hold: int = 1) -> np.ndarray:
+    """First env step at which a curve reaches ``threshold`` (``curve >= threshold``) and,
+    with ``hold > 1``, stays there for ``hold`` consecutive evaluation points.
+
+    ``hold = 1`` is the paper's Table 5 statistic (the first evaluation that touches the
+    level; later dips are ignored). A curve that oscillates around a level touches it early
+    and often, so ``hold = k`` asks for ``k`` evaluations in a row at or above it (a run
+    whose last ``k - 1`` points are the only ones above has not held it: the window must lie
+    inside the curve). A supplementary, stricter reading, not a replacement.
 
     Args:
       steps: ``[points]`` env steps of the evaluation points (increasing).
       curve: ``[..., points]`` values at those steps.
       threshold: level to reach.
+      hold: consecutive evaluation points the level must be held (>= 1).
 
     Returns:
-      ``[...]`` float array of steps; NaN where the curve never reaches the threshold.
+      ``[...]`` float array of steps (the first point of the held window); NaN where the
+      curve never reaches (or never holds) the threshold.
     """
+    if isinstance(hold, bool) or not isinstance(hold, (int, np.integer)) or hold < 1:
+        raise ValueError(f"hold must be an integer >= 1, got {hold!r}")
     steps = np.asarray(steps, np.float64)
     c = np.asarray(curve, np.float64)
     hit = c >= threshold  # NaN compares False: a NaN eval never counts as reached
-    first = np.argmax(hit, axis=-1)
-    out = steps[first]
-    return np.where(hit.any(axis=-1), out, np.nan)
+    n = hit.shape[-1] - hold + 1  # windows [i, i + hold) inside the curve
+    if n <= 0:
+        return np.full(hit.shape[:-1], np.nan)
+    held = np.logical_and.reduce([hit[..., i:i + n] for i in range(hold)])
+    first = np.argmax(held, axis=-1)
+    return np.where(held.any(axis=-1), steps[first], np.nan)
 
 
 def normalized_score(ret, random_ret, oracle_ret):
@@ -126,12 +140,15 @@ def aggregate_curves(curves, reps: int = 2000, size: float = 0.95, seed: int = 0
     return {"point": point, "lo": lo, "hi": hi}
 
 
-def crossing_table(steps, curves, thresholds, reps: int = 2000, seed: int = 0
-                   ) -> list[dict[str, float]]:
+def crossing_table(steps, curves, thresholds, reps: int = 2000, seed: int = 0,
+                   hold: int = 1) -> list[dict[str, float]]:
     """Table 5 rows: IQM + CI over runs of the first-crossing step for each threshold.
 
     Args:
-      steps: ``[points]``; curves: ``[runs, points]`` (normalised scores).
+      steps: ``[points]``; curves: ``[runs, points]`` or ``[runs, strata, points]``
+        (normalised scores).
+      hold: consecutive evaluations the level must be held (``first_crossing``; 1 = the
+        paper's first touch).
 
     Returns:
       One dict per threshold with ``threshold``, ``iqm``, ``lo``, ``hi`` (``inf`` = not reached)
@@ -139,7 +156,7 @@ def crossing_table(steps, curves, thresholds, reps: int = 2000, seed: int = 0
     """
     rows = []
     for th in thresholds:
-        x = first_crossing(steps, curves, th)
+        x = first_crossing(steps, curves, th, hold)
         point, lo, hi = stratified_bootstrap_ci(x, iqm, reps, seed=seed)
         rows.append({"threshold": float(th), "iqm": point, "lo": lo, "hi": hi,
                      "reached": float(np.mean(~np.isnan(x)))})

@@ -106,6 +106,42 @@ def test_report_reads_a_pooled_study(two_studies, tmp_path):
     assert "| 0.9 | 125 | 250 | 0.50 |" in text
 
 
+def test_pool_hold_counts_only_held_crossings(tmp_path):
+    # "osc" scores 1, 0, 1, 1 in every run (touches every level at 100, holds it for two
+    # evaluations from 300, never for three); "sac" scores 1 from 100 on.
+    studies = []
+    for name, seed, oracle, random in (("A", 0, -10.0, -110.0), ("B", 1, -50.0, -250.0)):
+        d = _study(tmp_path, name, seed, oracle, random, {"sac": [100] * 4, "osc": [100] * 4})
+        rows = [["env_steps", "seed", "return", "random_return"]] + [
+            [s, i, oracle if s != 200 else random, random] for i in range(4) for s in STEPS]
+        with open(d / "runs" / "pointer" / "osc.csv", "w", newline="") as f:
+            csv.writer(f).writerows(rows)
+        studies.append(d)
+    iqm = {}
+    for hold in (1, 2, 3):
+        out = tmp_path / f"pooled-hold{hold}"
+        res = pool.pool(studies, "pointer", ["sac", "osc"], out, reps=50, hold=hold)
+        by = {(r["method"], r["threshold"]): r for r in res["table"]}
+        iqm[hold] = (by[("sac", 0.9)]["steps_iqm"], by[("osc", 0.9)]["steps_iqm"],
+                     by[("osc", 0.9)]["reached"])
+        assert json.loads((out / "meta.json").read_text())["hold"] == hold
+        assert ("held for" in (out / "compare.md").read_text()) == (hold > 1)
+    assert iqm[1] == (100.0, 100.0, 1.0)
+    assert iqm[2] == (100.0, 300.0, 1.0)
+    assert iqm[3][:2] == (100.0, math.inf) and iqm[3][2] == 0.0
+    text = report.build(tmp_path / "pooled-hold2", tmp_path / "no_fig14", tmp_path / "R.md",
+                        write=False)
+    assert "**Held crossings**" in text and "`pool --hold 2`" in text
+    assert "Held crossings" not in report.build(tmp_path / "pooled-hold1", tmp_path / "nf",
+                                                tmp_path / "R.md", write=False)
+    with pytest.raises(pool.PoolError, match="--hold must be an integer >= 1"):
+        pool.pool(studies, "pointer", ["sac", "osc"], tmp_path / "bad", reps=10, hold=0)
+    assert not (tmp_path / "bad").exists()
+    with pytest.raises(SystemExit):
+        pool.main(["--studies", ",".join(map(str, studies)), "--task", "pointer",
+                   "--methods", "sac,osc", "--out", str(tmp_path / "bad"), "--hold", "0"])
+
+
 @pytest.mark.parametrize("case, match", [
     ("same_seed", "share a root seed"),
     ("seed_count", "has 3 seeds"),

@@ -65,6 +65,23 @@ def test_first_crossing():
     np.testing.assert_array_equal(stats.first_crossing(steps, runs, 0.5), [20, 0, 10])
 
 
+def test_held_crossing_needs_consecutive_points():
+    # An oscillating curve touches 0.5 at 10, holds it two points from 30, three never.
+    steps = np.array([0, 10, 20, 30, 40])
+    curve = np.array([0.0, 0.6, 0.2, 0.6, 0.7])
+    assert stats.first_crossing(steps, curve, 0.5, hold=1) == 10
+    assert stats.first_crossing(steps, curve, 0.5, hold=2) == 30
+    assert np.isnan(stats.first_crossing(steps, curve, 0.5, hold=3))  # 30, 40 only: no window
+    assert np.isnan(stats.first_crossing(steps, curve, 0.0, hold=6))  # longer than the curve
+    runs = np.array([[[0.6, 0.6, 0.0, 0.0, 0.0]], [[0.0, 0.6, np.nan, 0.6, 0.6]]])
+    np.testing.assert_array_equal(stats.first_crossing(steps, runs, 0.5, hold=2), [[0], [30]])
+    rows = stats.crossing_table(steps, curve[None], [0.5], reps=10, hold=2)
+    assert rows[0]["iqm"] == 30 and rows[0]["reached"] == 1.0
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(ValueError, match="hold must be an integer >= 1"):
+            stats.first_crossing(steps, curve, 0.5, hold=bad)
+
+
 def test_normalized_score():
     assert stats.normalized_score(5.0, 0.0, 10.0) == pytest.approx(0.5)
     # negative returns (costs): random -100, oracle -20; -40 is 60/80 of the way
