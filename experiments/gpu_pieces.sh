@@ -11,7 +11,9 @@
 # in session 35 the tree was over 64 MiB again (65.5 MiB counted in 4 KiB blocks): drop
 # mujoco/mjx/test_data and mujoco/mjx/integration_test from the mujoco_mjx wheel the same way
 # (7.3 -> 0.7 MB; only mjx's own tests read them; session 35 checked that mjx imports and
-# steps without them)):
+# steps without them); since session 41 the tracked tree alone is ~31 MB (the committed
+# studies), so move every experiments/results/* but oracle/ out of the checkout for the call and
+# back after it (the pieces read only oracle/)):
 #   COMPARE_ARGS="--gpu-sized --seeds 5 --env-steps 100000" \
 #     bash experiments/gpu_pieces.sh reach:sac:150 reach:hvat_sac:330
 # A spec is task:method:limit_s; method "oracle" computes that task's oracle for the budget in
