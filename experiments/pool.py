@@ -82,18 +82,23 @@ def _study(path: Path, task: str, methods: list[str]) -> dict:
 
 
 def pool(studies: list[Path], task: str, methods: list[str], out: Path, reps: int = 2000,
-         argv: list[str] | None = None, hold: int = 1) -> dict:
+         argv: list[str] | None = None, hold: int = 1, after: int | None = None) -> dict:
     """Pools ``methods`` of ``task`` over ``studies`` (one goal set each) into ``out``.
 
     ``hold > 1`` makes every first crossing a *held* one (``stats.first_crossing``: the level
     kept for ``hold`` consecutive evaluations), recorded in ``meta.json`` and stated in
-    ``compare.md`` and RESULTS.md; 1 is the paper's first touch.
+    ``compare.md`` and RESULTS.md; 1 is the paper's first touch. ``after`` (env steps)
+    ignores every evaluation at or before it (e.g. the warm-up, when no update has run), so
+    a level touched only by the untrained actor's luck does not count; recorded and stated
+    the same way; ``None`` counts every evaluation.
 
     Returns ``{"table", "final", "target", "norm": {method: [seeds, goal sets, P]}}``; raises
     ``PoolError`` (before writing anything) when the studies do not pool.
     """
     if isinstance(hold, bool) or not isinstance(hold, int) or hold < 1:
         raise PoolError(f"--hold must be an integer >= 1, got {hold!r}")
+    if after is not None and (isinstance(after, bool) or not isinstance(after, int) or after < 0):
+        raise PoolError(f"--after must be an integer >= 0 (env steps), got {after!r}")
     if len(studies) < 2:
         raise PoolError("pooling needs at least two studies")
     if not methods:
@@ -125,7 +130,8 @@ def pool(studies: list[Path], task: str, methods: list[str], out: Path, reps: in
         n = np.stack(per, axis=1)  # [seeds, goal sets, P]
         norm[m] = n
         curves[m] = (steps0, n, stats.aggregate_curves(n, reps=reps))
-        for row in stats.crossing_table(steps0, n, THRESHOLDS, reps=reps, hold=hold):
+        for row in stats.crossing_table(steps0, n, THRESHOLDS, reps=reps, hold=hold,
+                                       after=after):
             table.append({"task": task, "method": m, "threshold": row["threshold"],
                           "raw_return_at_threshold": math.nan, "steps_iqm": row["iqm"],
                           "steps_lo": row["lo"], "steps_hi": row["hi"],
@@ -150,7 +156,7 @@ def pool(studies: list[Path], task: str, methods: list[str], out: Path, reps: in
             "budget": first["meta"].get("budget"), "seeds": n_seeds * len(studies),
             "seeds_per_goal_set": n_seeds, "env_steps": first["meta"].get("env_steps"),
             "eval_interval": first["meta"].get("eval_interval"), "tasks": [task],
-            "methods": methods, "hold": hold,
+            "methods": methods, "hold": hold, "after": after,
             "sources": [{"study": os.path.relpath(p, out), "seed": s["seed"],
                          "oracle_return": s["oracle"], "random_return": s["random"]}
                         for p, s in zip(studies, loaded, strict=True)]}
@@ -160,6 +166,9 @@ def pool(studies: list[Path], task: str, methods: list[str], out: Path, reps: in
           *([f"First crossings **held for {hold} consecutive evaluations** ({hold} x "
              f"{meta['eval_interval']} env steps; the step is the window's first), not the "
              "paper's first touch.", ""] if hold > 1 else []),
+          *([f"Evaluations at env steps <= {after} **do not count** (`--after {after}`): a "
+             "level is reached at the first evaluation after that, a supplementary reading.",
+             ""] if after is not None else []),
           "| method | " + " | ".join(f"steps to {t}" for t in THRESHOLDS) + " | final normalised |",
           "|---|" + "---|" * (len(THRESHOLDS) + 1)]
     for m in methods:
@@ -185,10 +194,14 @@ def main(argv=None) -> dict:
     p.add_argument("--hold", type=int, default=1,
                    help="consecutive evaluations a level must be held to count as reached "
                         "(1 = the paper's first touch)")
+    p.add_argument("--after", type=int, default=None,
+                   help="ignore evaluations at env steps <= this (e.g. the warm-up, when no "
+                        "update has run); default: count every evaluation")
     a = p.parse_args(argv)
     try:
         return pool([Path(s) for s in a.studies.split(",") if s], a.task,
-                    [m for m in a.methods.split(",") if m], Path(a.out), a.reps, argv, a.hold)
+                    [m for m in a.methods.split(",") if m], Path(a.out), a.reps, argv, a.hold,
+                    a.after)
     except PoolError as e:
         p.error(str(e))
 

@@ -278,6 +278,11 @@ def build(compare: Path, fig14: Path, out: Path, write: bool = True) -> str:
               f"{meta['hold']} consecutive evaluations at or above it (`pool --hold "
               f"{meta['hold']}`), a stricter reading than the paper's first touch; the step "
               "columns and the target check below use it."] if meta.get("hold", 1) > 1 else []),
+           *([f"- **Evaluations at env steps <= {meta['after']} do not count** (`pool --after "
+              f"{meta['after']}`: the warm-up, when no update has run): a level counts as "
+              "reached at the first evaluation after that, a supplementary reading; the step "
+              "columns and the target check below use it."]
+             if meta.get("after") is not None else []),
            f"- Budget `{budget}`: {meta.get('seeds')} seeds per method, "
            f"{meta.get('env_steps')} env steps per method and seed, evaluation every "
            f"{meta.get('eval_interval')} env steps (deterministic policy, fixed goals shared by "

@@ -79,7 +79,8 @@ def stratified_bootstrap_ci(scores, stat: Stat = iqm, reps: int = 2000, size: fl
     return float(point), float(lo), float(hi)
 
 
-def first_crossing(steps, curve, threshold: float, hold: int = 1) -> np.ndarray:
+def first_crossing(steps, curve, threshold: float, hold: int = 1,
+                   after: int | None = None) -> np.ndarray:
     """First env step at which a curve reaches ``threshold`` (``curve >= threshold``) and,
     with ``hold > 1``, stays there for ``hold`` consecutive evaluation points.
 
@@ -94,6 +95,10 @@ def first_crossing(steps, curve, threshold: float, hold: int = 1) -> np.ndarray:
       curve: ``[..., points]`` values at those steps.
       threshold: level to reach.
       hold: consecutive evaluation points the level must be held (>= 1).
+      after: when given, evaluations at env steps ``<= after`` never count (e.g. the
+        warm-up, where no update has run and a score over the level is the untrained
+        actor's luck); a held window must then lie wholly after it. Another supplementary
+        reading; ``None`` (default) counts every evaluation.
 
     Returns:
       ``[...]`` float array of steps (the first point of the held window); NaN where the
@@ -101,9 +106,14 @@ def first_crossing(steps, curve, threshold: float, hold: int = 1) -> np.ndarray:
     """
     if isinstance(hold, bool) or not isinstance(hold, (int, np.integer)) or hold < 1:
         raise ValueError(f"hold must be an integer >= 1, got {hold!r}")
+    if after is not None and (isinstance(after, bool) or not isinstance(after, (int, np.integer))
+                              or after < 0):
+        raise ValueError(f"after must be None or an integer >= 0, got {after!r}")
     steps = np.asarray(steps, np.float64)
     c = np.asarray(curve, np.float64)
     hit = c >= threshold  # NaN compares False: a NaN eval never counts as reached
+    if after is not None:
+        hit = np.logical_and(hit, steps > after)
     n = hit.shape[-1] - hold + 1  # windows [i, i + hold) inside the curve
     if n <= 0:
         return np.full(hit.shape[:-1], np.nan)
@@ -141,7 +151,7 @@ def aggregate_curves(curves, reps: int = 2000, size: float = 0.95, seed: int = 0
 
 
 def crossing_table(steps, curves, thresholds, reps: int = 2000, seed: int = 0,
-                   hold: int = 1) -> list[dict[str, float]]:
+                   hold: int = 1, after: int | None = None) -> list[dict[str, float]]:
     """Table 5 rows: IQM + CI over runs of the first-crossing step for each threshold.
 
     Args:
@@ -149,6 +159,7 @@ def crossing_table(steps, curves, thresholds, reps: int = 2000, seed: int = 0,
         (normalised scores).
       hold: consecutive evaluations the level must be held (``first_crossing``; 1 = the
         paper's first touch).
+      after: evaluations at env steps ``<= after`` never count (``first_crossing``).
 
     Returns:
       One dict per threshold with ``threshold``, ``iqm``, ``lo``, ``hi`` (``inf`` = not reached)
@@ -156,7 +167,7 @@ def crossing_table(steps, curves, thresholds, reps: int = 2000, seed: int = 0,
     """
     rows = []
     for th in thresholds:
-        x = first_crossing(steps, curves, th, hold)
+        x = first_crossing(steps, curves, th, hold, after)
         point, lo, hi = stratified_bootstrap_ci(x, iqm, reps, seed=seed)
         rows.append({"threshold": float(th), "iqm": point, "lo": lo, "hi": hi,
                      "reached": float(np.mean(~np.isnan(x)))})

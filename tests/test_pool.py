@@ -142,6 +142,40 @@ def test_pool_hold_counts_only_held_crossings(tmp_path):
                    "--methods", "sac,osc", "--out", str(tmp_path / "bad"), "--hold", "0"])
 
 
+def test_pool_after_ignores_warmup_touches(tmp_path):
+    # "lucky" scores 1 at 100 (the untrained actor's luck in a warm-up that ends at 100), 0 at
+    # 200 and 1 from 300 on; "sac" scores 1 from 200 on. First touch favours lucky; --after
+    # 100 reads 300 for it and 200 for sac, so the ratio flips from 0.5 to 1.5.
+    studies = []
+    for name, seed, oracle, random in (("A", 0, -10.0, -110.0), ("B", 1, -50.0, -250.0)):
+        d = _study(tmp_path, name, seed, oracle, random, {"sac": [200] * 4, "lucky": [100] * 4})
+        rows = [["env_steps", "seed", "return", "random_return"]] + [
+            [s, i, oracle if s != 200 else random, random] for i in range(4) for s in STEPS]
+        with open(d / "runs" / "pointer" / "lucky.csv", "w", newline="") as f:
+            csv.writer(f).writerows(rows)
+        studies.append(d)
+    got = {}
+    for after in (None, 100):
+        out = tmp_path / f"pooled-after{after}"
+        res = pool.pool(studies, "pointer", ["sac", "lucky"], out, reps=50, after=after)
+        by = {(r["method"], r["threshold"]): r["steps_iqm"] for r in res["table"]}
+        got[after] = (by[("sac", 0.9)], by[("lucky", 0.9)])
+        assert json.loads((out / "meta.json").read_text())["after"] == after
+        assert ("do not count" in (out / "compare.md").read_text()) == (after is not None)
+    assert got[None] == (200.0, 100.0) and got[100] == (200.0, 300.0)
+    text = report.build(tmp_path / "pooled-after100", tmp_path / "no_fig14", tmp_path / "R.md",
+                        write=False)
+    assert "Evaluations at env steps <= 100 do not count" in text and "`pool --after 100`" in text
+    assert "do not count" not in report.build(tmp_path / "pooled-afterNone", tmp_path / "nf",
+                                              tmp_path / "R.md", write=False)
+    with pytest.raises(pool.PoolError, match="--after must be an integer >= 0"):
+        pool.pool(studies, "pointer", ["sac", "lucky"], tmp_path / "bad", reps=10, after=-1)
+    assert not (tmp_path / "bad").exists()
+    with pytest.raises(SystemExit):
+        pool.main(["--studies", ",".join(map(str, studies)), "--task", "pointer",
+                   "--methods", "sac,lucky", "--out", str(tmp_path / "bad"), "--after", "-5"])
+
+
 @pytest.mark.parametrize("case, match", [
     ("same_seed", "share a root seed"),
     ("seed_count", "has 3 seeds"),

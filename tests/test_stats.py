@@ -82,6 +82,27 @@ def test_held_crossing_needs_consecutive_points():
             stats.first_crossing(steps, curve, 0.5, hold=bad)
 
 
+def test_crossing_after_ignores_early_evaluations():
+    # The curve touches 0.5 at 10 (the "warm-up" luck), dips, and comes back from 30 on.
+    steps = np.array([0, 10, 20, 30, 40])
+    curve = np.array([0.0, 0.6, 0.2, 0.6, 0.7])
+    assert stats.first_crossing(steps, curve, 0.5, after=None) == 10
+    assert stats.first_crossing(steps, curve, 0.5, after=9) == 10  # 10 > 9 still counts
+    assert stats.first_crossing(steps, curve, 0.5, after=10) == 30  # <= after never counts
+    assert stats.first_crossing(steps, curve, 0.65, after=10) == 40
+    assert np.isnan(stats.first_crossing(steps, curve, 0.5, after=40))  # nothing after 40
+    # with hold, a window may not start inside the ignored part: [0.6 @ 0, 0.6 @ 10] held
+    # twice, but after=0 leaves only 30-40 as a two-point window
+    held = np.array([0.6, 0.6, 0.0, 0.6, 0.6])
+    assert stats.first_crossing(steps, held, 0.5, hold=2) == 0
+    assert stats.first_crossing(steps, held, 0.5, hold=2, after=0) == 30
+    rows = stats.crossing_table(steps, curve[None], [0.5], reps=10, after=10)
+    assert rows[0]["iqm"] == 30 and rows[0]["reached"] == 1.0
+    for bad in (-1, 1.5, True, "10"):
+        with pytest.raises(ValueError, match="after must be None or an integer >= 0"):
+            stats.first_crossing(steps, curve, 0.5, after=bad)
+
+
 def test_normalized_score():
     assert stats.normalized_score(5.0, 0.0, 10.0) == pytest.approx(0.5)
     # negative returns (costs): random -100, oracle -20; -40 is 60/80 of the way
