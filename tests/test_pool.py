@@ -106,17 +106,37 @@ def test_report_reads_a_pooled_study(two_studies, tmp_path):
     assert "| 0.9 | 125 | 250 | 0.50 |" in text
 
 
+def _dip_studies(tmp_path: Path, dip: str, sac_cross: int) -> list[Path]:
+    """Two studies (root seeds 0 and 1, own raw scales): ``sac`` scores 0 before ``sac_cross``
+    and 1 from it; ``dip`` scores 1 at every evaluation but 200, where it scores 0."""
+    studies = []
+    for name, seed, oracle, random in (("A", 0, -10.0, -110.0), ("B", 1, -50.0, -250.0)):
+        d = _study(tmp_path, name, seed, oracle, random, {"sac": [sac_cross] * 4, dip: [100] * 4})
+        rows = [["env_steps", "seed", "return", "random_return"]] + [
+            [s, i, oracle if s != 200 else random, random] for i in range(4) for s in STEPS]
+        with open(d / "runs" / "pointer" / f"{dip}.csv", "w", newline="") as f:
+            csv.writer(f).writerows(rows)
+        studies.append(d)
+    return studies
+
+
+def _assert_rejected(tmp_path: Path, studies: list[Path], method: str, match: str, **bad):
+    """``bad`` (one keyword of ``pool.pool``) is refused before anything is written, by the
+    function (``PoolError``) and by the command line (argparse exit)."""
+    with pytest.raises(pool.PoolError, match=match):
+        pool.pool(studies, "pointer", ["sac", method], tmp_path / "bad", reps=10, **bad)
+    assert not (tmp_path / "bad").exists()
+    (key, value), = bad.items()
+    with pytest.raises(SystemExit):
+        pool.main(["--studies", ",".join(map(str, studies)), "--task", "pointer", "--methods",
+                   f"sac,{method}", "--out", str(tmp_path / "bad"), f"--{key}", str(value)])
+    assert not (tmp_path / "bad").exists()
+
+
 def test_pool_hold_counts_only_held_crossings(tmp_path):
     # "osc" scores 1, 0, 1, 1 in every run (touches every level at 100, holds it for two
     # evaluations from 300, never for three); "sac" scores 1 from 100 on.
-    studies = []
-    for name, seed, oracle, random in (("A", 0, -10.0, -110.0), ("B", 1, -50.0, -250.0)):
-        d = _study(tmp_path, name, seed, oracle, random, {"sac": [100] * 4, "osc": [100] * 4})
-        rows = [["env_steps", "seed", "return", "random_return"]] + [
-            [s, i, oracle if s != 200 else random, random] for i in range(4) for s in STEPS]
-        with open(d / "runs" / "pointer" / "osc.csv", "w", newline="") as f:
-            csv.writer(f).writerows(rows)
-        studies.append(d)
+    studies = _dip_studies(tmp_path, "osc", 100)
     iqm = {}
     for hold in (1, 2, 3):
         out = tmp_path / f"pooled-hold{hold}"
@@ -134,26 +154,14 @@ def test_pool_hold_counts_only_held_crossings(tmp_path):
     assert "**Held crossings**" in text and "`pool --hold 2`" in text
     assert "Held crossings" not in report.build(tmp_path / "pooled-hold1", tmp_path / "nf",
                                                 tmp_path / "R.md", write=False)
-    with pytest.raises(pool.PoolError, match="--hold must be an integer >= 1"):
-        pool.pool(studies, "pointer", ["sac", "osc"], tmp_path / "bad", reps=10, hold=0)
-    assert not (tmp_path / "bad").exists()
-    with pytest.raises(SystemExit):
-        pool.main(["--studies", ",".join(map(str, studies)), "--task", "pointer",
-                   "--methods", "sac,osc", "--out", str(tmp_path / "bad"), "--hold", "0"])
+    _assert_rejected(tmp_path, studies, "osc", "--hold must be an integer >= 1", hold=0)
 
 
 def test_pool_after_ignores_warmup_touches(tmp_path):
     # "lucky" scores 1 at 100 (the untrained actor's luck in a warm-up that ends at 100), 0 at
     # 200 and 1 from 300 on; "sac" scores 1 from 200 on. First touch favours lucky; --after
     # 100 reads 300 for it and 200 for sac, so the ratio flips from 0.5 to 1.5.
-    studies = []
-    for name, seed, oracle, random in (("A", 0, -10.0, -110.0), ("B", 1, -50.0, -250.0)):
-        d = _study(tmp_path, name, seed, oracle, random, {"sac": [200] * 4, "lucky": [100] * 4})
-        rows = [["env_steps", "seed", "return", "random_return"]] + [
-            [s, i, oracle if s != 200 else random, random] for i in range(4) for s in STEPS]
-        with open(d / "runs" / "pointer" / "lucky.csv", "w", newline="") as f:
-            csv.writer(f).writerows(rows)
-        studies.append(d)
+    studies = _dip_studies(tmp_path, "lucky", 200)
     got = {}
     for after in (None, 100):
         out = tmp_path / f"pooled-after{after}"
@@ -168,12 +176,7 @@ def test_pool_after_ignores_warmup_touches(tmp_path):
     assert "Evaluations at env steps <= 100 do not count" in text and "`pool --after 100`" in text
     assert "do not count" not in report.build(tmp_path / "pooled-afterNone", tmp_path / "nf",
                                               tmp_path / "R.md", write=False)
-    with pytest.raises(pool.PoolError, match="--after must be an integer >= 0"):
-        pool.pool(studies, "pointer", ["sac", "lucky"], tmp_path / "bad", reps=10, after=-1)
-    assert not (tmp_path / "bad").exists()
-    with pytest.raises(SystemExit):
-        pool.main(["--studies", ",".join(map(str, studies)), "--task", "pointer",
-                   "--methods", "sac,lucky", "--out", str(tmp_path / "bad"), "--after", "-5"])
+    _assert_rejected(tmp_path, studies, "lucky", "--after must be an integer >= 0", after=-1)
 
 
 @pytest.mark.parametrize("case, match", [
