@@ -35,6 +35,9 @@ PY=${PY:-python3}
 export PYTHONPATH=/tmp/site:$PWD XLA_PYTHON_CLIENT_PREALLOCATE=false
 unset MUJOCO_GL
 W=/tmp/pieces
+# a warm device machine keeps /tmp between calls: without this, `compare` would reuse the last
+# call's csvs ("reusing /tmp/pieces/runs/...") and train nothing (session 43)
+rm -rf "$W"
 mkdir -p "$W/oracle"
 nvidia-smi --query-gpu=name --format=csv,noheader > "$OUT/card.txt" 2>&1 || echo cpu > "$OUT/card.txt"
 [ -z "${PARALLEL:-}" ] || echo "PARALLEL: $# pieces shared the card; walls are not clean timings" >> "$OUT/card.txt"
