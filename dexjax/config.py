@@ -360,11 +360,20 @@ class TrainConfig:
     error on real transitions for reference. Costs ``plan_batch * (horizon + 1)`` simulator
     steps a round; changes no training state or random stream. Needs ``env.impl="jax"``;
     no-op with ``hvat_dynamics="true"``."""
+    rounds_at_first_update: bool = False
+    """Count the model and HVAT rounds (every ``model_update_every`` / ``plan_every`` train
+    steps) from the first train step that updates the networks, so both rounds run at it.
+    False (the default; every study before session 43) counts from train step 0: with a
+    warm-up that is not a multiple of those periods, or when learning waits for the replay to
+    hold one minibatch (``sac.batch_size / num_envs`` train steps), the first rounds come up
+    to ``plan_every - 1`` train steps after SAC's first update, and in those steps HVAT-SAC
+    is plain SAC."""
     hvat_start_steps: int = 0
     """Environment steps (per seed) before the first HVAT round; 0 (the paper) plans from the
-    end of warm-up on. Not in the paper: a later start lets the ensemble train on more real
-    data before its plans enter the critic's batches (the model still trains from the start;
-    until then every minibatch row is real)."""
+    first model round after the warm-up on (see ``rounds_at_first_update``). Not in the
+    paper: a later start lets the ensemble train on more real data before its plans enter the
+    critic's batches (the model still trains from the start; until then every minibatch row
+    is real)."""
     seed: int = 0
     """Root PRNG seed."""
     num_seeds: int = 1

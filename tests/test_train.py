@@ -133,6 +133,47 @@ def test_hvat_start_steps_delays_the_first_round(built):
     assert int(s_l.seeds.hvat.size[0]) == 2 * cfg.train.plan_batch * cfg.planner.horizon
 
 
+def test_round_schedule_counts_from_the_first_update():
+    # The cpu-small budget at warm-up 80: 16 envs and sac.batch_size 256, so learning waits
+    # for 256 rows, i.e. train step 15 (16 rows a step), not step 5; with plan_every 25 the
+    # default's first round is step 25 (10 SAC-only updates), the option's step 15.
+    f = step_lib.first_learning_step(80, 16, 256)
+    assert f == 15
+    assert step_lib.first_learning_step(1600, 16, 256) == 100  # the warm-up binds
+    assert step_lib.first_learning_step(16, 4, 16) == 4  # tiny(): warm-up 4 steps
+    assert step_lib.first_learning_step(0, 4, 16) == 3  # 16 rows after step 3
+    assert step_lib.first_learning_step(0, 4, 18) == 4  # a partial step rounds up
+    learning = range(f, 100)
+    assert [s for s in learning if step_lib.round_due(s, 25, 0)] == [25, 50, 75]
+    assert [s for s in learning if step_lib.round_due(s, 25, f)] == [15, 40, 65, 90]
+    due = jax.jit(lambda s: step_lib.round_due(s, 25, 15))
+    assert bool(due(jnp.int32(40))) and not bool(due(jnp.int32(25)))
+
+
+# Slow-marked when written (session 43: a second compile of the tiny HVAT step, ~100 s, as the
+# test above); the schedule itself is tested on plain ints just above.
+@pytest.mark.slow
+def test_rounds_at_first_update_plans_at_the_first_update(built):
+    # tiny(): learning from train step 4 (warm-up 16 rows / 4 envs), model every 2, plan every
+    # 3. Default: model rounds at 4, 6, ..., plans at 6 (the first multiple of 3 once the model
+    # has had a round). With the option the first plan is at step 4 and then every 3.
+    cfg, _, init, train_step = built
+    per_step = lambda m: np.asarray(m["hvat/rounds"]).sum(axis=-1)  # [8]
+    s = init(jax.random.PRNGKey(0))
+    _, m = _chunk(s, train_step, 8)
+    np.testing.assert_array_equal(np.flatnonzero(per_step(m)), [6])
+    cfg_a = cfg.replace(**{"train.rounds_at_first_update": True}).validate()
+    b_a = train_loop._build(cfg_a)
+    from dexjax.train import sharding
+
+    s_a = sharding.init_sharded(b_a.init, jax.random.PRNGKey(0), b_a.shardings)
+    s_a, m_a = _chunk(s_a, b_a.train_step, 8)
+    np.testing.assert_array_equal(np.flatnonzero(per_step(m_a)), [4, 7])
+    model_steps = np.asarray(s_a.seeds.dynamics.step)
+    assert (model_steps == 2 * cfg.train.model_updates_per_round).all()  # rounds at 4 and 6
+    assert int(s_a.seeds.hvat.size[0]) == 2 * cfg.train.plan_batch * cfg.planner.horizon
+
+
 # Slow-marked in session 11 (335 s: the iLQR through MJX compiles on CPU; a diagnostic mode,
 # train.hvat_dynamics="true"; kept out of the default run for its 15-minute budget).
 @pytest.mark.slow

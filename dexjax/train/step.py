@@ -107,6 +107,22 @@ def _cond_or_zeros(pred: jax.Array, fn: Callable, *args):
     return jax.lax.cond(pred, fn, skip, *args)
 
 
+def first_learning_step(warmup_steps: int, num_envs: int, min_fill: int) -> int:
+    """The first train step that updates the networks: the warm-up is over and the replay
+    holds ``min_fill`` rows (one minibatch of the largest learner). One train step adds
+    ``num_envs`` rows, so row count after step ``i`` is ``(i + 1) * num_envs``."""
+    return max(-(-warmup_steps // num_envs), -(-min_fill // num_envs) - 1)
+
+
+def round_due(step, every: int, phase: int):
+    """Whether a periodic round (model update or HVAT planning) falls on train ``step``:
+    ``(step - phase) % every == 0``. ``phase`` 0 counts from train step 0 (the default);
+    ``first_learning_step`` puts a round on the first update (``train.rounds_at_first_update``).
+    Works on Python ints and traced int32 scalars alike; steps before ``phase`` may read
+    True, so callers AND it with ``learning``."""
+    return (step - phase) % every == 0
+
+
 def make_hvat_solver(cfg: Config, env, agent: Agent, predict: Callable = dyn.predict) -> Callable:
     """The batched HVAT planning solve of one round (step 4 of the module doc).
 
@@ -428,6 +444,7 @@ def make(cfg: Config, env) -> tuple[Callable, Callable]:
     warmup_train_steps = -(-t.warmup_steps // N)
     hvat_start_train_steps = -(-t.hvat_start_steps // N)
     min_fill = max(sac_batch, cfg.dynamics.batch_size if use_model else 0)
+    phase = first_learning_step(t.warmup_steps, N, min_fill) if t.rounds_at_first_update else 0
 
     def train_step(ts: TrainState):
         step = ts.step
@@ -437,11 +454,11 @@ def make(cfg: Config, env) -> tuple[Callable, Callable]:
         learning = jnp.logical_and(~warm, filled)
         metrics = dict(m_act)
         if t.hvat:
-            do_plan = jnp.logical_and(learning, step % t.plan_every == 0)
+            do_plan = jnp.logical_and(learning, round_due(step, t.plan_every, phase))
             if t.hvat_start_steps > 0:  # train.hvat_start_steps (not in the paper)
                 do_plan = jnp.logical_and(do_plan, step >= hvat_start_train_steps)
         if use_model:
-            do_model = jnp.logical_and(learning, step % t.model_update_every == 0)
+            do_model = jnp.logical_and(learning, round_due(step, t.model_update_every, phase))
             seeds, m_dyn = _cond_or_zeros(do_model, _per_seed(model_seed, S), seeds)
             metrics.update({f"dynamics/{k}": v for k, v in m_dyn.items()})
             # Plan only once the model has had at least one round.
