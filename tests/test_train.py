@@ -58,6 +58,20 @@ def _chunk(state, train_step, n):
     return train_loop.run_chunk_placed(state, train_step, n, placement)
 
 
+def _rounds_per_step(m) -> np.ndarray:
+    """HVAT rounds run at each train step of a chunk's metrics, summed over seeds: ``[T]``."""
+    return np.asarray(m["hvat/rounds"]).sum(axis=-1)
+
+
+def _variant_state(cfg: Config, **over):
+    """``(train_step, state)`` of ``cfg`` with ``over`` applied, built as the trainer builds
+    it and initialised from PRNGKey(0) (a second compile of the tiny step: slow tests only)."""
+    from dexjax.train import sharding
+
+    b = train_loop._build(cfg.replace(**over).validate())
+    return b.train_step, sharding.init_sharded(b.init, jax.random.PRNGKey(0), b.shardings)
+
+
 def test_no_retrace_and_determinism(built):
     cfg, _, init, train_step = built
     n = cfg.train.chunk_length
@@ -117,19 +131,13 @@ def test_hvat_start_steps_delays_the_first_round(built):
     # plans from step 6 on, every 3 steps once learning and the model has had a round); the
     # HVAT buffer stays empty until then, and rounds run after it.
     cfg, _, init, train_step = built
-    per_step = lambda m: np.asarray(m["hvat/rounds"]).sum(axis=-1)  # [8]
-    s = init(jax.random.PRNGKey(0))
-    s, m = _chunk(s, train_step, 8)
-    assert int(s.seeds.hvat.size[0]) > 0 and per_step(m)[6] > 0  # the default: a round at 6
-    cfg_l = cfg.replace(**{"train.hvat_start_steps": 40}).validate()
-    b_l = train_loop._build(cfg_l)
-    from dexjax.train import sharding
-
-    s_l = sharding.init_sharded(b_l.init, jax.random.PRNGKey(0), b_l.shardings)
-    s_l, m1 = _chunk(s_l, b_l.train_step, 8)
-    assert int(s_l.seeds.hvat.size[0]) == 0 and per_step(m1).sum() == 0
-    s_l, m2 = _chunk(s_l, b_l.train_step, 8)  # steps 8-15: rounds at 12 and 15 only
-    np.testing.assert_array_equal(np.flatnonzero(per_step(m2)) + 8, [12, 15])
+    s, m = _chunk(init(jax.random.PRNGKey(0)), train_step, 8)
+    assert int(s.seeds.hvat.size[0]) > 0 and _rounds_per_step(m)[6] > 0  # the default: at 6
+    step_l, s_l = _variant_state(cfg, **{"train.hvat_start_steps": 40})
+    s_l, m1 = _chunk(s_l, step_l, 8)
+    assert int(s_l.seeds.hvat.size[0]) == 0 and _rounds_per_step(m1).sum() == 0
+    s_l, m2 = _chunk(s_l, step_l, 8)  # steps 8-15: rounds at 12 and 15 only
+    np.testing.assert_array_equal(np.flatnonzero(_rounds_per_step(m2)) + 8, [12, 15])
     assert int(s_l.seeds.hvat.size[0]) == 2 * cfg.train.plan_batch * cfg.planner.horizon
 
 
@@ -158,17 +166,11 @@ def test_rounds_at_first_update_plans_at_the_first_update(built):
     # 3. Default: model rounds at 4, 6, ..., plans at 6 (the first multiple of 3 once the model
     # has had a round). With the option the first plan is at step 4 and then every 3.
     cfg, _, init, train_step = built
-    per_step = lambda m: np.asarray(m["hvat/rounds"]).sum(axis=-1)  # [8]
-    s = init(jax.random.PRNGKey(0))
-    _, m = _chunk(s, train_step, 8)
-    np.testing.assert_array_equal(np.flatnonzero(per_step(m)), [6])
-    cfg_a = cfg.replace(**{"train.rounds_at_first_update": True}).validate()
-    b_a = train_loop._build(cfg_a)
-    from dexjax.train import sharding
-
-    s_a = sharding.init_sharded(b_a.init, jax.random.PRNGKey(0), b_a.shardings)
-    s_a, m_a = _chunk(s_a, b_a.train_step, 8)
-    np.testing.assert_array_equal(np.flatnonzero(per_step(m_a)), [4, 7])
+    _, m = _chunk(init(jax.random.PRNGKey(0)), train_step, 8)
+    np.testing.assert_array_equal(np.flatnonzero(_rounds_per_step(m)), [6])
+    step_a, s_a = _variant_state(cfg, **{"train.rounds_at_first_update": True})
+    s_a, m_a = _chunk(s_a, step_a, 8)
+    np.testing.assert_array_equal(np.flatnonzero(_rounds_per_step(m_a)), [4, 7])
     model_steps = np.asarray(s_a.seeds.dynamics.step)
     assert (model_steps == 2 * cfg.train.model_updates_per_round).all()  # rounds at 4 and 6
     assert int(s_a.seeds.hvat.size[0]) == 2 * cfg.train.plan_batch * cfg.planner.horizon
