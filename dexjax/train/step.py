@@ -444,14 +444,14 @@ def make(cfg: Config, env) -> tuple[Callable, Callable]:
     warmup_train_steps = -(-t.warmup_steps // N)
     hvat_start_train_steps = -(-t.hvat_start_steps // N)
     min_fill = max(sac_batch, cfg.dynamics.batch_size if use_model else 0)
-    phase = first_learning_step(t.warmup_steps, N, min_fill) if t.rounds_at_first_update else 0
+    first_learning = first_learning_step(t.warmup_steps, N, min_fill)
+    phase = first_learning if t.rounds_at_first_update else 0
 
     def train_step(ts: TrainState):
         step = ts.step
         warm = step < warmup_train_steps
         seeds, m_act = _per_seed(act_seed, S, in_axes=(0, None))(ts.seeds, warm)
-        filled = (step + 1) * N >= min_fill
-        learning = jnp.logical_and(~warm, filled)
+        learning = step >= first_learning  # warm-up over and one minibatch in the replay
         metrics = dict(m_act)
         if t.hvat:
             do_plan = jnp.logical_and(learning, round_due(step, t.plan_every, phase))
