@@ -166,15 +166,11 @@ class PlannerConfig:
     (1.3x over 0 at B64)."""
     jacobian: str = "auto"
     """How the dynamics Jacobians ``[f_x f_u]`` are formed: ``"forward"`` (``jax.jacfwd``,
-    ``n + m`` JVPs a step), ``"reverse"`` (``jax.jacrev``, ``n`` VJPs a step),
-    ``"linearize"`` (one ``jax.linearize``, its linear map pushed over the ``n + m`` basis
-    tangents: the primal runs once even through a ``while_loop``) or ``"auto"`` (reverse on
-    CPU, where it measured 1.26x faster on the bench MLP's Jacobians, when the dynamics can be
-    reverse-differentiated; linearize on CPU when they cannot, e.g. MJX's physics step, where
-    it measured 12.6x faster than forward on the pointer and 0.70x on reach, session 44;
-    forward on other backends: on an H100 reverse measured only 2.5% faster on a whole HVAT
-    round, before the session-6 planner fix, and is not re-measured). Same values to
-    rounding."""
+    ``n + m`` JVPs a step), ``"reverse"`` (``jax.jacrev``, ``n`` VJPs a step) or ``"auto"``
+    (reverse on CPU, where it measured 1.26x faster on the bench MLP's Jacobians, when the
+    dynamics can be reverse-differentiated, e.g. not MJX's physics step; forward on other
+    backends: on an H100 reverse measured only 2.5% faster on a whole HVAT round, before the
+    session-6 planner fix, and is not re-measured). Same values to rounding."""
     jacobian_precision: str = "default"
     """Matmul precision of the dynamics Jacobians only (``jax.default_matmul_precision``):
     ``"default"`` (the backend's), ``"highest"`` (full fp32), ``"tensorfloat32"`` or
@@ -517,7 +513,7 @@ class Config:
                              f"whole grid), got {p.line_search_chunk!r}")
         _nonnegative("planner.linearize_chunk", p.linearize_chunk)
         _positive_int("planner.scan_unroll", p.scan_unroll)
-        _choice("planner.jacobian", p.jacobian, ("auto", "forward", "reverse", "linearize"))
+        _choice("planner.jacobian", p.jacobian, ("auto", "forward", "reverse"))
         _choice("planner.jacobian_precision", p.jacobian_precision,
                 ("default", "highest", "tensorfloat32", "bfloat16"))
         _choice("planner.riccati_precision", p.riccati_precision,

@@ -4,10 +4,8 @@ On exactly the trainer's evaluation episodes: the same reset keys
 (``dexjax.train.evaluate.eval_keys(seed, E)``, so the same start states and goals), the same
 episode length ``L`` and the same reward (``env.step``'s ``-cost``). At every control step the
 adaptive iLQR kernel plans ``horizon`` steps on ``env.physics_dynamics`` (the simulator itself,
-differentiated through ``planner.jacobian="auto"``: ``jax.linearize`` on the CPU, ``jacfwd``
-elsewhere; 12.6x faster than ``jacfwd`` on the pointer's CPU Jacobians, session 44) from
-the current physics state, the first control is applied with ``env.step``, and the plan is
-shifted as the next warm start (``planner.mpc``'s scheme).
+differentiated with ``jacfwd``) from the current physics state, the first control is applied
+with ``env.step``, and the plan is shifted as the next warm start (``planner.mpc``'s scheme).
 The planner's stage cost is ``env.cost(physics_to_s(x_t, u_t), u_t, goal)`` (as Fig. 10),
 while the reward scores the state after the step; the oracle is therefore a strong
 controller, not a bound: a learned policy may score above 1.

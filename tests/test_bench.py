@@ -66,17 +66,3 @@ def test_sac_variants_ab_runs_both_layouts_and_restores_the_library(tmp_path):
     _, st = sac_variants._variant("separate", None, 1, jax.random.PRNGKey(0), (buf, buf))
     assert set(st.critic_params["params"]) == {"q0", "q1"}
 
-
-@pytest.mark.slow
-def test_mjx_jacobians_times_both_modes_and_they_agree(tmp_path):
-    """``bench.mjx_jacobians`` times forward and linearize Jacobians of MJX's pointer step on a
-    short horizon in one process, and the two modes give the same Jacobians."""
-    from bench import mjx_jacobians
-
-    rows = mjx_jacobians.main(["--tasks", "pointer", "--horizon", "2", "--repeats", "1",
-                               "--out", str(tmp_path)])
-    (r,) = rows
-    assert r["forward_median_s"] > 0 and r["linearize_median_s"] > 0
-    assert np.isfinite(r["forward_over_linearize"])
-    assert r["fx_max_rel_diff"] < 1e-5 and r["fu_max_rel_diff"] < 1e-5
-    assert json.loads((tmp_path / "mjx_jacobians.json").read_text()) == rows

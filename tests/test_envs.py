@@ -270,13 +270,6 @@ def test_physics_dynamics_matches_step_and_jacobian_is_finite():
     jx, ju = jax.jit(jax.jacfwd(env.physics_dynamics, argnums=(1, 2)))((), x, u)
     assert jx.shape == (env.physics_size, env.physics_size) and ju.shape == (env.physics_size, 6)
     assert np.all(np.isfinite(jx)) and np.all(np.isfinite(ju)) and np.abs(ju).max() > 0
-    # planner.jacobian="linearize" (the CPU's "auto" for MJX): the same Jacobians through
-    # the constraint solver's while_loop, from one linearisation (9-23x faster, session 44)
-    from dexjax.planner.lqr import jac_linearize
-    lx, lu = jax.jit(lambda x, u: jac_linearize(
-        lambda x, u: env.physics_dynamics((), x, u), x, u))(x, u)
-    np.testing.assert_allclose(lx, jx, rtol=1e-5, atol=1e-5 * np.abs(jx).max())
-    np.testing.assert_allclose(lu, ju, rtol=1e-5, atol=1e-5 * np.abs(ju).max())
 
 
 # reach is slow-marked (~20 s of compile): pointer exercises the hand and the pointer blocks

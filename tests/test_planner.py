@@ -335,7 +335,7 @@ def test_chunked_sequential_search_equals_one_at_a_time(x64, chunk):
 
 @pytest.mark.parametrize("over", [{"scan_unroll": 10}, {"scan_unroll": 3},
                                   {"linearize_chunk": 4}, {"jacobian": "forward"},
-                                  {"jacobian": "reverse"}, {"jacobian": "linearize"}])
+                                  {"jacobian": "reverse"}])
 def test_unroll_and_linearize_chunk_do_not_change_the_solve(x64, over):
     """``scan_unroll``, ``linearize_chunk`` and ``jacobian`` are speed settings only: the whole
     batched solve (iterations, backward passes, controls, costs) equals the default one."""
@@ -364,8 +364,7 @@ def _dynamic_loop(p, x, u):
 def test_jacobian_modes_agree_and_auto_falls_back(x64):
     """``linearize``'s forward and reverse Jacobians agree (finite differences as the oracle
     for one entry); ``"auto"`` is reverse for a reverse-differentiable model on CPU and
-    linearize (forward elsewhere) for one jacrev cannot trace (a data-dependent loop, as in
-    MJX's physics step); ``"linearize"`` equals ``"forward"`` on both."""
+    forward for one jacrev cannot trace (a data-dependent loop, as in MJX's physics step)."""
     from dexjax.planner import lqr
 
     kp, kx, ku, kg = jax.random.split(jax.random.PRNGKey(3), 4)
@@ -387,8 +386,7 @@ def test_jacobian_modes_agree_and_auto_falls_back(x64):
     f_loop = lambda x, u: _dynamic_loop(None, x, u)  # noqa: E731
     expect = "reverse" if jax.default_backend() == "cpu" else "forward"
     assert lqr.resolve_jacobian("auto", f_mlp, X[0], U[0]) == expect
-    assert lqr.resolve_jacobian("auto", f_loop, X[0], U[0]) == (
-        "linearize" if jax.default_backend() == "cpu" else "forward")
+    assert lqr.resolve_jacobian("auto", f_loop, X[0], U[0]) == "forward"
     assert lqr.resolve_jacobian("reverse", f_loop, X[0], U[0]) == "reverse"
     with pytest.raises(ValueError, match="jacobian"):
         lqr.resolve_jacobian("central")
@@ -396,13 +394,6 @@ def test_jacobian_modes_agree_and_auto_falls_back(x64):
     la = lin(_dynamic_loop, goal_cost, None, goal, Xl, U, jacobian="auto")
     lfl = lin(_dynamic_loop, goal_cost, None, goal, Xl, U, jacobian="forward")
     np.testing.assert_allclose(la.fx, lfl.fx)
-    ll = lin(_dynamic_loop, goal_cost, None, goal, Xl, U, jacobian="linearize")
-    np.testing.assert_allclose(ll.fx, lfl.fx, atol=1e-12)
-    np.testing.assert_allclose(ll.fu, lfl.fu, atol=1e-12)
-    assert not np.allclose(lfl.fx[0], np.eye(N_NL))  # the loop ran: 0.9^2 on the diagonal
-    llm = lin(mlp_dynamics, goal_cost, params, goal, X, U, jacobian="linearize")
-    np.testing.assert_allclose(llm.fx, lf.fx, atol=1e-12)
-    np.testing.assert_allclose(llm.fu, lf.fu, atol=1e-12)
     with pytest.raises(ValueError, match="while_loop|fori_loop"):
         lin(_dynamic_loop, goal_cost, None, goal, Xl, U, jacobian="reverse")
 

@@ -7,7 +7,6 @@ caller vmaps the whole solve.
 from __future__ import annotations
 
 import contextlib
-import functools
 from typing import Any, Callable, NamedTuple
 
 import jax
@@ -17,7 +16,6 @@ from jax.scipy.linalg import cho_solve
 
 DynamicsFn = Callable[[Any, jax.Array, jax.Array], jax.Array]
 CostFn = Callable[[Any, jax.Array, jax.Array, jax.Array], jax.Array]
-JACOBIAN_MODES = ("auto", "forward", "reverse", "linearize")
 
 
 class Linearization(NamedTuple):
@@ -58,42 +56,19 @@ def resolve_jacobian(jacobian: str, f: Callable | None = None, x=None, u=None) -
 
     ``"auto"`` is ``"reverse"`` on the CPU backend when ``f`` can be reverse-differentiated
     (checked abstractly with ``jax.eval_shape``, at trace time: MJX's physics step, for one,
-    holds a ``while_loop`` that ``jacrev`` rejects), ``"linearize"`` on the CPU when it cannot,
-    and ``"forward"`` on other backends. Measured on this project's 2-core CPU (session 44,
-    one 10-step trajectory's Jacobians, the machine loaded): MJX's pointer step 199 ms against
-    ``jacfwd``'s 2 512 ms (12.6x; contacts make the constraint solver's loop run), reach 30.6
-    against 21.5 ms (0.70x; no contacts, the loop exits at once); linearize wins where the
-    Jacobians cost the most.
+    holds a ``while_loop`` that ``jacrev`` rejects) and ``"forward"`` otherwise.
     """
-    if jacobian not in JACOBIAN_MODES:
-        raise ValueError(f"jacobian must be one of {JACOBIAN_MODES}, got {jacobian!r}")
+    if jacobian not in ("auto", "forward", "reverse"):
+        raise ValueError(f"jacobian must be 'auto', 'forward' or 'reverse', got {jacobian!r}")
     if jacobian != "auto":
         return jacobian
     if jax.default_backend() != "cpu" or f is None:
         return "forward"
     try:
         jax.eval_shape(jax.jacrev(f, argnums=(0, 1)), x, u)
-    except Exception:  # noqa: BLE001 - any reason jacrev cannot trace f means: no reverse
-        return "linearize"
+    except Exception:  # noqa: BLE001 - any reason jacrev cannot trace f means: use jacfwd
+        return "forward"
     return "reverse"
-
-
-def jac_linearize(f: Callable, x: jax.Array, u: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """``(f_x [n', n], f_u [n', m])`` of ``f(x, u)`` from one ``jax.linearize`` and the
-    linear map pushed over the ``n + m`` basis tangents with ``vmap``.
-
-    The same numbers as ``jax.jacfwd`` (to rounding), but the primal runs once: ``jacfwd``
-    vmaps ``jvp`` over the tangents, and a ``while_loop`` in ``f`` (MJX's constraint solver)
-    then carries its primal batched ``n + m`` times, while ``linearize`` splits the primal
-    from the tangent map before the tangents are batched. Measured on MJX's pointer step
-    (n 21, m 6, this 2-core CPU, one step): 11 ms against 102-260 ms for ``jacfwd``; on a
-    function without such a loop it costs somewhat more than ``jacfwd`` (its residuals).
-    """
-    n, m = x.shape[-1], u.shape[-1]
-    _, lin = jax.linearize(f, x, u)
-    eye = jnp.eye(n + m, dtype=x.dtype)
-    cols = jax.vmap(lambda e: lin(e[:n], e[n:].astype(u.dtype)))(eye)  # [n + m, n']
-    return cols[:n].T, cols[n:].T
 
 
 def linearize(dynamics_fn: DynamicsFn, cost_fn: CostFn, dyn_params, cost_params,
@@ -112,9 +87,8 @@ def linearize(dynamics_fn: DynamicsFn, cost_fn: CostFn, dyn_params, cost_params,
         ``batch_size``); 0 means all ``H``. Under a large vmap, all ``H`` at once makes the
         JVP activations ``[B H (n+m), hidden]`` overflow the CPU caches (measured, B = 64:
         68 ms all at once, 39-43 ms in chunks of 3-5 steps).
-      jacobian: ``"forward"`` (``n + m`` JVPs a step), ``"reverse"`` (``n`` VJPs a step),
-        ``"linearize"`` (one linearisation, ``n + m`` tangent pushes: :func:`jac_linearize`)
-        or ``"auto"`` (see :func:`resolve_jacobian`; ``PlannerConfig.jacobian``).
+      jacobian: ``"forward"`` (``n + m`` JVPs a step), ``"reverse"`` (``n`` VJPs a step) or
+        ``"auto"`` (see :func:`resolve_jacobian`; ``PlannerConfig.jacobian``).
       precision: matmul precision of the dynamics Jacobians (``"default"`` leaves the
         backend's; ``PlannerConfig.jacobian_precision``); the cost derivatives keep the default.
     """
@@ -125,8 +99,7 @@ def linearize(dynamics_fn: DynamicsFn, cost_fn: CostFn, dyn_params, cost_params,
         return dynamics_fn(dyn_params, x, u)
 
     mode = resolve_jacobian(jacobian, f, X[0], U[0])
-    jac_raw = (functools.partial(jac_linearize, f) if mode == "linearize" else
-               {"forward": jax.jacfwd, "reverse": jax.jacrev}[mode](f, argnums=(0, 1)))
+    jac_raw = {"forward": jax.jacfwd, "reverse": jax.jacrev}[mode](f, argnums=(0, 1))
 
     def jac(x, u):
         with matmul_precision(precision):  # read when the dots are traced
