@@ -65,4 +65,3 @@ def test_sac_variants_ab_runs_both_layouts_and_restores_the_library(tmp_path):
     buf = bench_sac._filled_buffer(jax.random.PRNGKey(1), 512)
     _, st = sac_variants._variant("separate", None, 1, jax.random.PRNGKey(0), (buf, buf))
     assert set(st.critic_params["params"]) == {"q0", "q1"}
-
