@@ -1,0 +1,99 @@
+"""GPU diagnostic for the batched env step (issue 8): what the env's control step costs at the
+issue's 16384 envs and above, with the physics sub-steps as a loop or unrolled. Not part of
+``make bench`` (its sizes are for a GPU); run
+``python -m bench.env_sweep [--tasks reach,pointer] [--sizes 16384,65536]
+[--variants fori,unroll] [--out DIR]``.
+
+Same rollout as ``bench/bench_env.py`` (``jit(scan(vmap(env.step)))``, 20 control steps, fixed
+random actions); the variants change only how one control step runs its ``sim_substeps``
+``mjx.step`` calls:
+
+* ``fori``: ``lax.fori_loop`` (the env's code, ``Hand.control_step``);
+* ``unroll``: a Python loop, so the sub-steps are one straight-line program that XLA can fuse
+  across and that has no device loop (and no loop-predicate round trip) of its own.
+
+Each row records the final observations' largest difference to the first variant of its task
+and size (0 when the variants compute the same thing) and is printed as one JSON line as soon
+as it is measured; all rows go to ``<out>/env_sweep.json``. XLA flags (for example
+``XLA_FLAGS=--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL``, CUDA graphs for loops) are
+set from the environment by the caller and recorded in each row.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+from mujoco import mjx
+
+from bench.bench_env import STEPS
+from bench.common import time_fn
+
+
+def _unrolled(hand):
+    """``Hand.control_step`` with the sub-steps as a Python loop."""
+    def control_step(d):
+        for _ in range(hand.cfg.sim_substeps):
+            d = mjx.step(hand.mx, d)
+        return d
+    return control_step
+
+
+def _rollout_time(env, n: int, steps: int):
+    keys = jax.random.split(jax.random.PRNGKey(0), n)
+    st0 = jax.jit(jax.vmap(env.reset))(keys)
+    acts = jax.random.uniform(jax.random.PRNGKey(1), (steps, n, env.action_size),
+                              minval=-1.0, maxval=1.0)
+
+    @jax.jit
+    def rollout(st, acts):
+        def body(st, a):
+            return jax.vmap(env.step)(st, a), ()
+        return jax.lax.scan(body, st, acts)[0].obs
+
+    t = time_fn(lambda: rollout(st0, acts), warmup=1, repeats=5)
+    return t, rollout(st0, acts)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--tasks", default="reach,pointer")
+    ap.add_argument("--sizes", default="16384")
+    ap.add_argument("--variants", default="fori,unroll")
+    ap.add_argument("--out", default=".")
+    args = ap.parse_args(argv)
+
+    import dexjax.envs as E
+
+    rows = []
+    flags = os.environ.get("XLA_FLAGS", "")
+    for task in args.tasks.split(","):
+        for n in [int(s) for s in args.sizes.split(",")]:
+            first = None
+            for variant in args.variants.split(","):
+                env = E.make(task)
+                if variant == "unroll":
+                    env.hand.control_step = _unrolled(env.hand)
+                elif variant != "fori":
+                    raise SystemExit(f"unknown variant {variant!r} (fori, unroll)")
+                t, obs = _rollout_time(env, n, STEPS)
+                first = obs if first is None else first
+                r = {"task": task, "envs": n, "variant": variant, "steps": STEPS, **t,
+                     "control_steps_per_s": n * STEPS / t["median_s"],
+                     "max_obs_diff_vs_first": float(jnp.max(jnp.abs(obs - first))),
+                     "xla_flags": flags, "device": jax.devices()[0].device_kind}
+                print(json.dumps(r), flush=True)
+                rows.append(r)
+    Path(args.out).mkdir(parents=True, exist_ok=True)
+    tag = "cb" if "command_buffer" in flags else "default"
+    (Path(args.out) / f"env_sweep-{tag}.json").write_text(json.dumps(rows, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
