@@ -68,6 +68,11 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=".")
     args = ap.parse_args(argv)
 
+    variants = args.variants.split(",")
+    unknown = sorted(set(variants) - {"fori", "unroll"})
+    if unknown:
+        raise SystemExit(f"unknown variant(s) {unknown} (choose from fori, unroll)")
+
     import dexjax.envs as E
 
     rows = []
@@ -75,12 +80,10 @@ def main(argv=None) -> int:
     for task in args.tasks.split(","):
         for n in [int(s) for s in args.sizes.split(",")]:
             first = None
-            for variant in args.variants.split(","):
+            for variant in variants:
                 env = E.make(task)
                 if variant == "unroll":
                     env.hand.control_step = _unrolled(env.hand)
-                elif variant != "fori":
-                    raise SystemExit(f"unknown variant {variant!r} (fori, unroll)")
                 t, obs = _rollout_time(env, n, STEPS)
                 first = obs if first is None else first
                 r = {"task": task, "envs": n, "variant": variant, "steps": STEPS, **t,

@@ -43,6 +43,13 @@ def test_cli_rejects_unknown_variants():
         profile_plan.main(["run", "--variants", "seq256,warp9"])
 
 
+def test_env_sweep_rejects_unknown_variants_before_building_an_env():
+    from bench import env_sweep
+
+    with pytest.raises(SystemExit, match="warp9"):
+        env_sweep.main(["--variants", "fori,warp9", "--tasks", "reach", "--sizes", "1"])
+
+
 def test_sac_variants_ab_runs_both_layouts_and_restores_the_library(tmp_path):
     """``bench.sac_variants`` times the two twin-critic layouts (one row each, finite losses,
     JSON written) and leaves ``nets.TwinQNetwork`` as it found it."""
