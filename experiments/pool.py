@@ -49,10 +49,11 @@ class PoolError(ValueError):
     """The studies cannot be pooled (the message names the study and what differs)."""
 
 
-def _study(path: Path, task: str, methods: list[str]) -> dict:
+def _study(path: Path, task: str, methods: list[str], random_rtol: float = 1e-3) -> dict:
     """One study's pieces of ``task``: ``{"meta", "oracle", "random", "seed", "ep_len",
     "pieces": {method: (steps [P], returns [seeds, P], random return)}}``; the random
-    return of the pieces agrees to float rounding, each piece is normalised with its own."""
+    return of the pieces must agree to ``random_rtol`` (relative; default float rounding),
+    each piece is normalised with its own."""
     if not (path / "meta.json").exists():
         raise PoolError(f"{path}: no meta.json (not a compare.py --out folder?)")
     meta = json.loads((path / "meta.json").read_text())
@@ -72,17 +73,19 @@ def _study(path: Path, task: str, methods: list[str]) -> dict:
         cfg = json.loads(csv_path.with_suffix(".json").read_text())["config"]
         seed, ep_len = int(cfg["train"]["seed"]), int(cfg["env"]["episode_length"])
         if out["seed"] is not None and (seed != out["seed"] or abs(rnd - out["random"])
-                                        > 1e-3 * max(1.0, abs(rnd))):
+                                        > random_rtol * max(1.0, abs(rnd))):
             raise PoolError(f"{path}: pieces of one study disagree on the root seed / random "
                             f"return ({m}: seed {seed}, random {rnd:.3f}; before: seed "
-                            f"{out['seed']}, random {out['random']:.3f})")
+                            f"{out['seed']}, random {out['random']:.3f}; --random-rtol is "
+                            f"{random_rtol:g})")
         out.update(seed=seed, random=rnd, ep_len=ep_len)
         out["pieces"][m] = (steps, ret, rnd)
     return out
 
 
 def pool(studies: list[Path], task: str, methods: list[str], out: Path, reps: int = 2000,
-         argv: list[str] | None = None, hold: int = 1, after: int | None = None) -> dict:
+         argv: list[str] | None = None, hold: int = 1, after: int | None = None,
+         random_rtol: float = 1e-3) -> dict:
     """Pools ``methods`` of ``task`` over ``studies`` (one goal set each) into ``out``.
 
     ``hold > 1`` makes every first crossing a *held* one (``stats.first_crossing``: the level
@@ -90,7 +93,12 @@ def pool(studies: list[Path], task: str, methods: list[str], out: Path, reps: in
     ``compare.md`` and RESULTS.md; 1 is the paper's first touch. ``after`` (env steps)
     ignores every evaluation at or before it (e.g. the warm-up, when no update has run), so
     a level touched only by the untrained actor's luck does not count; recorded and stated
-    the same way; ``None`` counts every evaluation.
+    the same way; ``None`` counts every evaluation. ``random_rtol`` is how far (relative)
+    the random-policy returns of one study's pieces may differ: 1e-3 (float rounding) by
+    default; pieces run by different programs or cards can differ by about 1 % over 500
+    chaotic steps (the same goal set: the root seeds must still agree), and each piece is
+    normalised with its own random return either way. A larger tolerance is recorded in
+    ``meta.json`` and stated in ``compare.md``.
 
     Returns ``{"table", "final", "target", "norm": {method: [seeds, goal sets, P]}}``; raises
     ``PoolError`` (before writing anything) when the studies do not pool.
@@ -99,11 +107,13 @@ def pool(studies: list[Path], task: str, methods: list[str], out: Path, reps: in
         raise PoolError(f"--hold must be an integer >= 1, got {hold!r}")
     if after is not None and (isinstance(after, bool) or not isinstance(after, int) or after < 0):
         raise PoolError(f"--after must be an integer >= 0 (env steps), got {after!r}")
+    if not (isinstance(random_rtol, (int, float)) and 0 <= random_rtol < 0.1):
+        raise PoolError(f"--random-rtol must be in [0, 0.1), got {random_rtol!r}")
     if len(studies) < 2:
         raise PoolError("pooling needs at least two studies")
     if not methods:
         raise PoolError("no methods to pool")
-    loaded = [_study(p, task, methods) for p in studies]
+    loaded = [_study(p, task, methods, random_rtol) for p in studies]
     first, p0 = loaded[0], studies[0]
     for s, p in zip(loaded[1:], studies[1:], strict=True):
         for key in ("budget", "env_steps", "eval_interval"):
@@ -156,7 +166,7 @@ def pool(studies: list[Path], task: str, methods: list[str], out: Path, reps: in
             "budget": first["meta"].get("budget"), "seeds": n_seeds * len(studies),
             "seeds_per_goal_set": n_seeds, "env_steps": first["meta"].get("env_steps"),
             "eval_interval": first["meta"].get("eval_interval"), "tasks": [task],
-            "methods": methods, "hold": hold, "after": after,
+            "methods": methods, "hold": hold, "after": after, "random_rtol": random_rtol,
             "sources": [{"study": os.path.relpath(p, out), "seed": s["seed"],
                          "oracle_return": s["oracle"], "random_return": s["random"]}
                         for p, s in zip(studies, loaded, strict=True)]}
@@ -169,6 +179,9 @@ def pool(studies: list[Path], task: str, methods: list[str], out: Path, reps: in
           *([f"Evaluations at env steps <= {after} **do not count** (`--after {after}`): a "
              "level is reached at the first evaluation after that, a supplementary reading.",
              ""] if after is not None else []),
+          *([f"The random-policy returns of one study's pieces differ by up to "
+             f"{_max_random_gap(loaded):.2%} (allowed: `--random-rtol {random_rtol:g}`); each "
+             "piece is normalised with its own.", ""] if random_rtol != 1e-3 else []),
           "| method | " + " | ".join(f"steps to {t}" for t in THRESHOLDS) + " | final normalised |",
           "|---|" + "---|" * (len(THRESHOLDS) + 1)]
     for m in methods:
@@ -181,6 +194,15 @@ def pool(studies: list[Path], task: str, methods: list[str], out: Path, reps: in
     (out / "compare.md").write_text("\n".join(md) + "\n")
     print("\n".join(md))
     return {"table": table, "final": final, "target": target, "norm": norm}
+
+
+def _max_random_gap(loaded: list[dict]) -> float:
+    """Largest relative gap between two pieces' random returns within one study."""
+    gaps = [0.0]
+    for s in loaded:
+        r = [p[2] for p in s["pieces"].values()]
+        gaps.append((max(r) - min(r)) / max(1.0, max(abs(x) for x in r)))
+    return max(gaps)
 
 
 def main(argv=None) -> dict:
@@ -197,11 +219,15 @@ def main(argv=None) -> dict:
     p.add_argument("--after", type=int, default=None,
                    help="ignore evaluations at env steps <= this (e.g. the warm-up, when no "
                         "update has run); default: count every evaluation")
+    p.add_argument("--random-rtol", type=float, default=1e-3,
+                   help="relative gap allowed between the random-policy returns of one study's "
+                        "pieces (default 1e-3, float rounding; ~0.02 for pieces from different "
+                        "programs or cards)")
     a = p.parse_args(argv)
     try:
         return pool([Path(s) for s in a.studies.split(",") if s], a.task,
                     [m for m in a.methods.split(",") if m], Path(a.out), a.reps, argv, a.hold,
-                    a.after)
+                    a.after, a.random_rtol)
     except PoolError as e:
         p.error(str(e))
 

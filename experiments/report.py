@@ -283,6 +283,11 @@ def build(compare: Path, fig14: Path, out: Path, write: bool = True) -> str:
               "reached at the first evaluation after that, a supplementary reading; the step "
               "columns and the target check below use it."]
              if meta.get("after") is not None else []),
+           *([f"- The random-policy returns of one study's pieces were allowed to differ by "
+              f"{meta['random_rtol']:.1%} (`pool --random-rtol {meta['random_rtol']:g}`: pieces "
+              "from different programs or cards; the same root seed); each run is normalised "
+              "with its own piece's random return."]
+             if meta.get("random_rtol", 1e-3) != 1e-3 else []),
            f"- Budget `{budget}`: {meta.get('seeds')} seeds per method, "
            f"{meta.get('env_steps')} env steps per method and seed, evaluation every "
            f"{meta.get('eval_interval')} env steps (deterministic policy, fixed goals shared by "

@@ -209,3 +209,28 @@ def test_report_refuses_a_folder_that_is_not_a_study(two_studies, tmp_path):
         report.main(["--compare", f"{a},{tmp_path / 'no-such-study'}", "--out",
                      str(tmp_path / "R.md")])
     assert not (tmp_path / "R.md").exists()
+
+
+def test_pool_random_rtol_admits_pieces_whose_random_returns_differ(two_studies, tmp_path):
+    """Pieces of one goal set run by different programs (cards) measure the random policy ~1 %
+    apart; the default tolerance (float rounding) rejects them, ``random_rtol`` admits them,
+    and each piece is still normalised with its own random return."""
+    a, b = two_studies
+    piece = a / "runs" / "pointer" / "hvat_sac.csv"
+    piece.write_text(piece.read_text().replace("-110.0", "-111.0"))  # 0.9 % off sac's -110
+    with pytest.raises(pool.PoolError, match="random -111.000.*--random-rtol is 0.001"):
+        pool.pool([a, b], "pointer", ["sac", "hvat_sac"], tmp_path / "strict", reps=10)
+    assert not (tmp_path / "strict").exists()
+    out = tmp_path / "loose"
+    res = pool.pool([a, b], "pointer", ["sac", "hvat_sac"], out, reps=50, random_rtol=0.02)
+    # A's hvat_sac seed 3 sits at its own random return (-111) at step 100: exactly 0 with its
+    # own random, -0.01 against sac's -110
+    assert res["norm"]["hvat_sac"][3, 0, 0] == 0.0
+    assert res["norm"]["hvat_sac"][3, 0, 1] == pytest.approx(1.0)
+    assert json.loads((out / "meta.json").read_text())["random_rtol"] == 0.02
+    assert "differ by up to 0.90%" in (out / "compare.md").read_text()
+    text = report.build(out, tmp_path / "nf", tmp_path / "R.md", write=False)
+    assert "`pool --random-rtol 0.02`" in text
+    with pytest.raises(pool.PoolError, match="--random-rtol must be in"):
+        pool.pool([a, b], "pointer", ["sac", "hvat_sac"], tmp_path / "bad", reps=10,
+                  random_rtol=0.5)
