@@ -2,7 +2,7 @@
 issue's 16384 envs and above, with the physics sub-steps as a loop or unrolled. Not part of
 ``make bench`` (its sizes are for a GPU); run
 ``python -m bench.env_sweep [--tasks reach,pointer] [--sizes 16384,65536]
-[--variants fori,unroll] [--out DIR]``.
+[--variants fori,unroll,raw] [--out DIR]``.
 
 Same rollout as ``bench/bench_env.py`` (``jit(scan(vmap(env.step)))``, 20 control steps, fixed
 random actions); the variants change only how one control step runs its ``sim_substeps``
@@ -10,7 +10,11 @@ random actions); the variants change only how one control step runs its ``sim_su
 
 * ``fori``: ``lax.fori_loop`` (the env's code, ``Hand.control_step``);
 * ``unroll``: a Python loop, so the sub-steps are one straight-line program that XLA can fuse
-  across and that has no device loop (and no loop-predicate round trip) of its own.
+  across and that has no device loop (and no loop-predicate round trip) of its own;
+* ``raw``: no env at all, only ``d.ctrl`` set from the action and the ``fori_loop`` of
+  ``mjx.step`` (what MJX itself costs at this size: the bound under the env's own work of
+  kinematics for the observation, reward, NaN guard and auto-reset). Its "observation" is
+  ``qpos``, so its difference column is not comparable.
 
 Each row records the final observations' largest difference to the first variant of its task
 and size (0 when the variants compute the same thing) and is printed as one JSON line as soon
@@ -60,18 +64,39 @@ def _rollout_time(env, n: int, steps: int):
     return t, rollout(st0, acts)
 
 
+def _raw_time(env, n: int, steps: int):
+    """The same rollout with only MJX: ctrl from the action, ``sim_substeps`` ``mjx.step``."""
+    hand = env.hand
+    keys = jax.random.split(jax.random.PRNGKey(0), n)
+    d0 = jax.jit(jax.vmap(env.reset))(keys).data
+    acts = jax.random.uniform(jax.random.PRNGKey(1), (steps, n, env.action_size),
+                              minval=-1.0, maxval=1.0)
+
+    @jax.jit
+    def rollout(d, acts):
+        def one(d, a):
+            return hand.control_step(d.replace(ctrl=hand.ctrl_from_action(a)))
+
+        def body(d, a):
+            return jax.vmap(one)(d, a), ()
+        return jax.lax.scan(body, d, acts)[0].qpos
+
+    t = time_fn(lambda: rollout(d0, acts), warmup=1, repeats=5)
+    return t, rollout(d0, acts)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--tasks", default="reach,pointer")
     ap.add_argument("--sizes", default="16384")
-    ap.add_argument("--variants", default="fori,unroll")
+    ap.add_argument("--variants", default="fori,unroll,raw")
     ap.add_argument("--out", default=".")
     args = ap.parse_args(argv)
 
     variants = args.variants.split(",")
-    unknown = sorted(set(variants) - {"fori", "unroll"})
+    unknown = sorted(set(variants) - {"fori", "unroll", "raw"})
     if unknown:
-        raise SystemExit(f"unknown variant(s) {unknown} (choose from fori, unroll)")
+        raise SystemExit(f"unknown variant(s) {unknown} (choose from fori, unroll, raw)")
 
     import dexjax.envs as E
 
@@ -84,11 +109,14 @@ def main(argv=None) -> int:
                 env = E.make(task)
                 if variant == "unroll":
                     env.hand.control_step = _unrolled(env.hand)
-                t, obs = _rollout_time(env, n, STEPS)
-                first = obs if first is None else first
+                t, obs = (_raw_time if variant == "raw" else _rollout_time)(env, n, STEPS)
+                if variant != "raw":
+                    first = obs if first is None else first
+                diff = (float(jnp.max(jnp.abs(obs - first)))
+                        if variant != "raw" and obs.shape == first.shape else None)
                 r = {"task": task, "envs": n, "variant": variant, "steps": STEPS, **t,
                      "control_steps_per_s": n * STEPS / t["median_s"],
-                     "max_obs_diff_vs_first": float(jnp.max(jnp.abs(obs - first))),
+                     "max_obs_diff_vs_first": diff,
                      "xla_flags": flags, "device": jax.devices()[0].device_kind}
                 print(json.dumps(r), flush=True)
                 rows.append(r)
