@@ -23,9 +23,11 @@ from bench.common import row, time_fn
 STEPS = 20  # control steps per timed scan
 
 
-def _ours(env, n: int, steps: int) -> float:
-    """Seconds for ``steps`` control steps of ``n`` vmapped envs (``reset``/``step``/
-    ``action_size``/``.obs`` interface: dexjax and Playground envs alike)."""
+def make_rollout(env, n: int, steps: int):
+    """``(rollout, st0, acts)``: ``rollout(st0, acts)`` runs ``steps`` control steps of ``n``
+    vmapped envs from their reset states under fixed random actions ``[steps, n, A]`` and
+    returns the final observations ``[n, obs]`` (``reset``/``step``/``action_size``/``.obs``
+    interface: dexjax and Playground envs alike)."""
     keys = jax.random.split(jax.random.PRNGKey(0), n)
     st0 = jax.jit(jax.vmap(env.reset))(keys)
     acts = jax.random.uniform(jax.random.PRNGKey(1), (steps, n, env.action_size),
@@ -38,6 +40,12 @@ def _ours(env, n: int, steps: int) -> float:
             return st, ()
         return jax.lax.scan(body, st, acts)[0].obs
 
+    return rollout, st0, acts
+
+
+def _ours(env, n: int, steps: int) -> float:
+    """Seconds for ``steps`` control steps of ``n`` vmapped envs."""
+    rollout, st0, acts = make_rollout(env, n, steps)
     t = time_fn(lambda: rollout(st0, acts), warmup=1, repeats=3)
     return t["median_s"]
 

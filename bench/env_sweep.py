@@ -35,7 +35,7 @@ import jax
 import jax.numpy as jnp
 from mujoco import mjx
 
-from bench.bench_env import STEPS
+from bench.bench_env import STEPS, make_rollout
 from bench.common import time_fn
 
 
@@ -49,17 +49,7 @@ def _unrolled(hand):
 
 
 def _rollout_time(env, n: int, steps: int):
-    keys = jax.random.split(jax.random.PRNGKey(0), n)
-    st0 = jax.jit(jax.vmap(env.reset))(keys)
-    acts = jax.random.uniform(jax.random.PRNGKey(1), (steps, n, env.action_size),
-                              minval=-1.0, maxval=1.0)
-
-    @jax.jit
-    def rollout(st, acts):
-        def body(st, a):
-            return jax.vmap(env.step)(st, a), ()
-        return jax.lax.scan(body, st, acts)[0].obs
-
+    rollout, st0, acts = make_rollout(env, n, steps)
     t = time_fn(lambda: rollout(st0, acts), warmup=1, repeats=5)
     return t, rollout(st0, acts)
 
