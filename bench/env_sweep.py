@@ -18,7 +18,8 @@ random actions); the variants change only how one control step runs its ``sim_su
 
 Each row records the final observations' largest difference to the first variant of its task
 and size (0 when the variants compute the same thing) and is printed as one JSON line as soon
-as it is measured; all rows go to ``<out>/env_sweep.json``. XLA flags (for example
+as it is measured; all rows go to ``<out>/env_sweep-default.json`` (``env_sweep-cb.json`` when
+``XLA_FLAGS`` turns command buffers on). XLA flags (for example
 ``XLA_FLAGS=--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL``, CUDA graphs for loops) are
 set from the environment by the caller and recorded in each row.
 """
@@ -57,10 +58,8 @@ def _rollout_time(env, n: int, steps: int):
 def _raw_time(env, n: int, steps: int):
     """The same rollout with only MJX: ctrl from the action, ``sim_substeps`` ``mjx.step``."""
     hand = env.hand
-    keys = jax.random.split(jax.random.PRNGKey(0), n)
-    d0 = jax.jit(jax.vmap(env.reset))(keys).data
-    acts = jax.random.uniform(jax.random.PRNGKey(1), (steps, n, env.action_size),
-                              minval=-1.0, maxval=1.0)
+    _, st0, acts = make_rollout(env, n, steps)  # the same reset states and actions
+    d0 = st0.data
 
     @jax.jit
     def rollout(d, acts):
@@ -100,10 +99,10 @@ def main(argv=None) -> int:
                 if variant == "unroll":
                     env.hand.control_step = _unrolled(env.hand)
                 t, obs = (_raw_time if variant == "raw" else _rollout_time)(env, n, STEPS)
+                diff = None
                 if variant != "raw":
                     first = obs if first is None else first
-                diff = (float(jnp.max(jnp.abs(obs - first)))
-                        if variant != "raw" and obs.shape == first.shape else None)
+                    diff = float(jnp.max(jnp.abs(obs - first)))
                 r = {"task": task, "envs": n, "variant": variant, "steps": STEPS, **t,
                      "control_steps_per_s": n * STEPS / t["median_s"],
                      "max_obs_diff_vs_first": diff,
