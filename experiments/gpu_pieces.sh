@@ -34,13 +34,16 @@ PY=${PY:-python3}
   --target /tmp/site .whl/*.whl || exit 1
 export PYTHONPATH=/tmp/site:$PWD XLA_PYTHON_CLIENT_PREALLOCATE=false
 unset MUJOCO_GL
-W=/tmp/pieces
+# W / TAG let two invocations with different COMPARE_ARGS (root seeds) share one call:
+# each has its own work folder, tarball ($OUT/pieces$TAG.tgz) and card$TAG.txt
+TAG=${TAG:-}
+W=/tmp/pieces$TAG
 # a warm device machine keeps /tmp between calls: without this, `compare` would reuse the last
 # call's csvs ("reusing /tmp/pieces/runs/...") and train nothing (session 43)
 rm -rf "$W"
 mkdir -p "$W/oracle"
-nvidia-smi --query-gpu=name --format=csv,noheader > "$OUT/card.txt" 2>&1 || echo cpu > "$OUT/card.txt"
-[ -z "${PARALLEL:-}" ] || echo "PARALLEL: $# pieces shared the card; walls are not clean timings" >> "$OUT/card.txt"
+nvidia-smi --query-gpu=name --format=csv,noheader > "$OUT/card$TAG.txt" 2>&1 || echo cpu > "$OUT/card$TAG.txt"
+[ -z "${PARALLEL:-}" ] || echo "PARALLEL: $# pieces shared the card; walls are not clean timings" >> "$OUT/card$TAG.txt"
 ORACLE_DIR=experiments/results/oracle
 
 piece() {  # task method limit
@@ -59,7 +62,7 @@ piece() {  # task method limit
       --ablations off --train-only --out "$W" ${COMPARE_ARGS:-} > "$W/$task-$method.log" 2>&1
     rc=$?
   fi
-  echo "$task $method rc=$rc wall=$(( $(date +%s) - start ))s" >> "$OUT/card.txt"
+  echo "$task $method rc=$rc wall=$(( $(date +%s) - start ))s" >> "$OUT/card$TAG.txt"
 }
 
 touch "$W/.start"
@@ -70,5 +73,5 @@ done
 wait
 find "$W" -name checkpoints -prune -o -name "*.png" -prune -o -name .start -o -type f -print \
   | sed "s|^$W/||" > "$W/manifest.txt"
-tar czf "$OUT/pieces.tgz" -C "$W" -T "$W/manifest.txt"
-cat "$OUT/card.txt"
+tar czf "$OUT/pieces$TAG.tgz" -C "$W" -T "$W/manifest.txt"
+cat "$OUT/card$TAG.txt"
