@@ -13,15 +13,23 @@ import pathlib
 import numpy as np
 
 HERE = pathlib.Path(__file__).resolve().parent
+# the pieces' eval csvs are committed in the per-root-seed study folders (a `runs/` folder
+# below a study folder is gitignored, so the raw call folders keep only logs and metrics)
+STUDY = HERE.parent.parent / "compare-gpu-pointer-100k-5seeds-seed{}/runs/pointer"
+
+
+def study(root_seed):
+    """The committed eval-csv folder of one root seed's pieces."""
+    return pathlib.Path(str(STUDY).format(root_seed))
 RUNS = {
     "SAC s0 (old, H200 s11)": HERE.parent / "runs/pointer/sac.csv",
     "m4 s0 (old, H200 s11)": HERE.parent / "runs/pointer/hvat_sac_m4.csv",
-    "SAC s0": HERE / "rootseed0/runs/pointer/sac.csv",
-    "m4 s0": HERE / "rootseed0/runs/pointer/hvat_sac_m4.csv",
-    "SAC s1": HERE / "rootseed1/runs/pointer/sac.csv",
-    "m4 s1": HERE / "rootseed1/runs/pointer/hvat_sac_m4.csv",
-    "h512 s0 (H100)": HERE / "rootseed0/runs/pointer/hvat_sac_angle_chi0_h512_diag.csv",
-    "h512 m4 s0": HERE / "rootseed0/runs/pointer/hvat_sac_angle_chi0_h512_m4_diag.csv",
+    "SAC s0": study(0) / "sac.csv",
+    "m4 s0": study(0) / "hvat_sac_m4.csv",
+    "SAC s1": study(1) / "sac.csv",
+    "m4 s1": study(1) / "hvat_sac_m4.csv",
+    "h512 s0 (H100)": study(0) / "hvat_sac_angle_chi0_h512_diag.csv",
+    "h512 m4 s0": study(0) / "hvat_sac_angle_chi0_h512_m4_diag.csv",
     "DDPG s0 (H100 s42)": HERE.parent / "runs/pointer/ddpg.csv",
 }
 

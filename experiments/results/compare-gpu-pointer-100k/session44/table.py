@@ -18,17 +18,16 @@ _spec = importlib.util.spec_from_file_location("s43", HERE.parent / "session43/t
 s43 = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(s43)
 
-P43, P44 = HERE.parent / "session43", HERE
 RUNS = {
-    "SAC s0": P43 / "rootseed0/runs/pointer/sac.csv",
-    "SAC s1": P43 / "rootseed1/runs/pointer/sac.csv",
-    "SAC s2": P44 / "rootseed2/runs/pointer/sac.csv",
-    "m4 s0": P43 / "rootseed0/runs/pointer/hvat_sac_m4.csv",
-    "m4 s1": P43 / "rootseed1/runs/pointer/hvat_sac_m4.csv",
-    "m4 s2": P44 / "rootseed2/runs/pointer/hvat_sac_m4.csv",
-    "h512 m4 s0": P43 / "rootseed0/runs/pointer/hvat_sac_angle_chi0_h512_m4_diag.csv",
-    "h512 m4 s1": P44 / "rootseed1/runs/pointer/hvat_sac_angle_chi0_h512_m4_diag.csv",
-    "h512 m4 s2": P44 / "rootseed2/runs/pointer/hvat_sac_angle_chi0_h512_m4_diag.csv",
+    "SAC s0": s43.study(0) / "sac.csv",
+    "SAC s1": s43.study(1) / "sac.csv",
+    "SAC s2": s43.study(2) / "sac.csv",
+    "m4 s0": s43.study(0) / "hvat_sac_m4.csv",
+    "m4 s1": s43.study(1) / "hvat_sac_m4.csv",
+    "m4 s2": s43.study(2) / "hvat_sac_m4.csv",
+    "h512 m4 s0": s43.study(0) / "hvat_sac_angle_chi0_h512_m4_diag.csv",
+    "h512 m4 s1": s43.study(1) / "hvat_sac_angle_chi0_h512_m4_diag.csv",
+    "h512 m4 s2": s43.study(2) / "hvat_sac_angle_chi0_h512_m4_diag.csv",
 }
 ROOTS = ("s0", "s1", "s2")
 
