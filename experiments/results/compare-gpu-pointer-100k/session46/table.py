@@ -43,7 +43,8 @@ def main():
                 for _ in range(20000)]
         lo, hi = np.percentile(boot, [2.5, 97.5])
         print(f"h512 m4 vs SAC {w}, {a.size} seeds each: SAC {a.mean():.1f}  h512 m4 "
-              f"{b.mean():.1f}  difference {b.mean() - a.mean():+.1f}  95% CI [{lo:+.1f}, {hi:+.1f}]")
+              f"{b.mean():.1f}  difference {b.mean() - a.mean():+.1f}  "
+              f"95% CI [{lo:+.1f}, {hi:+.1f}]")
     print("per root seed, final (104k) mean of 5 seeds:")
     for r in ROOTS + ("s4",):
         finals = {k: np.mean(list(data[f"{k} {r}"][104000].values()))

@@ -1,0 +1,100 @@
+"""Wall-clock to a normalised pointer score on the card (issue 8: "pointer to 0.9 in <= 5 min").
+
+For every complete `--gpu-sized` pointer piece of sessions 43-46 whose root seed has an
+oracle (root seeds 0-3), and for each of its 5 vmapped seeds, the first evaluation at or above
+the score (normalised with the root seed's CPU-computed oracle and the piece's own random
+return) and the wall time to it, bracketed: **low** = the training chunks' own seconds up to
+and including that chunk (`train/chunk_seconds`: the first chunk includes the train step's
+compile, evaluations excluded); **high** = low + everything else the piece spent (its wall in
+the call's `card*.txt` minus all its chunk seconds: process start, imports, the random-policy
+and every evaluation with their compiles), as if all of it came before the crossing. The
+true wall to the crossing lies in between. Pieces that shared the card ran slower than alone.
+
+    python experiments/results/compare-gpu-pointer-100k/session46/wallclock.py [--score 0.9]
+"""
+import argparse
+import json
+import pathlib
+import re
+
+import numpy as np
+
+HERE = pathlib.Path(__file__).resolve().parent
+ROOT = HERE.parent
+ORACLES = ROOT.parent / "oracle"
+H512 = "hvat_sac_angle_chi0_h512_m4_diag"
+PIECES = [  # (root seed, method, folder holding the run and its card files)
+    (0, "sac", ROOT / "session43/rootseed0/train_metrics"),
+    (0, "hvat_sac_m4", ROOT / "session43/rootseed0/train_metrics"),
+    (0, H512, ROOT / "session43/rootseed0/train_metrics"),
+    (1, "sac", ROOT / "session43/rootseed1/train_metrics"),
+    (1, "hvat_sac_m4", ROOT / "session43/rootseed1/train_metrics"),
+    (1, H512, ROOT / "session44/rootseed1"),
+    (2, "sac", ROOT / "session44/rootseed2"),
+    (2, "hvat_sac_m4", ROOT / "session44/rootseed2"),
+    (2, H512, ROOT / "session44/rootseed2"),
+    (3, "sac", ROOT / "session46/rootseed3"),
+    (3, H512, ROOT / "session46/rootseed3"),
+]
+
+
+def metrics_path(folder, method):
+    flat = folder / f"train_runs__pointer-{method}__metrics.jsonl"  # session 43's layout
+    return flat if flat.exists() else folder / f"train_runs/pointer-{method}/metrics.jsonl"
+
+
+def card_wall(folder, method):
+    """The piece's wall (s) and card from the last finished (rc=0) line of its card files."""
+    wall, card = None, None
+    for f in sorted(folder.glob("card*.txt")):
+        for line in f.read_text().splitlines():
+            if line.startswith("NVIDIA"):
+                name = line
+            m = re.fullmatch(rf"pointer {re.escape(method)} rc=0 wall=(\d+)s", line)
+            if m:
+                wall, card = float(m.group(1)), name
+    return wall, card
+
+
+def oracle_return(root_seed):
+    (path,) = ORACLES.glob(f"pointer_seed{root_seed}_E16_L500_H10_it20_*.json")
+    return json.loads(path.read_text())["return"]
+
+
+def crossings(rows, oracle, score):
+    """Per seed: (env steps, chunk seconds up to it) of the first evaluation >= score."""
+    seeds = sorted(k for k in rows[-1] if k.startswith("eval/return/seed"))
+    out, elapsed = {}, 0.0
+    for r in rows:
+        elapsed += r["train/chunk_seconds"]
+        for k in seeds:
+            if k in r and k not in out:
+                norm = (r[k] - r["eval/random_return"]) / (oracle - r["eval/random_return"])
+                if norm >= score:
+                    out[k] = (r["env_steps"], elapsed)
+    return [out.get(k) for k in seeds]
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--score", type=float, default=0.9)
+    score = ap.parse_args().score
+    print(f"| root seed | method | card, piece wall | seeds reaching {score} | env steps "
+          "(median) | wall to it, low-high (median over those seeds) | max over seeds, high |")
+    print("|---|---|---|---|---|---|---|")
+    for root, method, folder in PIECES:
+        rows = [json.loads(line) for line in metrics_path(folder, method).open()]
+        wall, card = card_wall(folder, method)
+        overhead = wall - sum(r["train/chunk_seconds"] for r in rows)
+        hits = [c for c in crossings(rows, oracle_return(root), score) if c is not None]
+        if not hits:
+            print(f"| {root} | {method} | {card}, {wall:.0f} s | 0 of 5 | - | - | - |")
+            continue
+        steps = np.median([h[0] for h in hits])
+        low = np.median([h[1] for h in hits])
+        print(f"| {root} | {method} | {card}, {wall:.0f} s | {len(hits)} of 5 | {steps:.0f} | "
+              f"{low:.0f}-{low + overhead:.0f} s | {max(h[1] for h in hits) + overhead:.0f} s |")
+
+
+if __name__ == "__main__":
+    main()
