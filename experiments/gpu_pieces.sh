@@ -28,6 +28,11 @@
 # then aggregate there with `python -m experiments compare ... --aggregate-only`.
 # A piece stopped by its limit leaves its partial train_runs/<task>-<method>/metrics.jsonl.
 # SKIP_INSTALL=1 PY=.venv/bin/python OUT=/tmp/o runs it on this machine (a smoke test).
+# Two root seeds in one call: install once, then two invocations in the background, e.g.
+#   SKIP_INSTALL=1 TAG=s3 COMPARE_ARGS="... --seed 3" bash experiments/gpu_pieces.sh ... &
+#   SKIP_INSTALL=1 TAG=s4 COMPARE_ARGS="... --seed 4" bash experiments/gpu_pieces.sh ... & wait
+# (session 46: three pieces on one H100, two of them HVAT, slowed each HVAT piece ~2x, past its
+# 570 s limit; keep to two pieces a card, at most one of them HVAT; tests/test_gpu_pieces.py).
 set -u
 PY=${PY:-python3}
 [ -n "${SKIP_INSTALL:-}" ] || python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \

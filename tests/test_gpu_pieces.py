@@ -1,0 +1,77 @@
+"""`experiments/gpu_pieces.sh`: the device-side runner of study pieces, with a stub Python.
+
+The stub stands in for `python -m experiments compare`: it writes one file under the `--out`
+folder it is given, named after the piece and the `--seed` in COMPARE_ARGS, so the test can
+check which work folder and tarball each piece ended up in.
+"""
+import os
+import subprocess
+import tarfile
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+STUB = """#!/usr/bin/env bash
+out= seed= method=oracle
+while [ $# -gt 0 ]; do
+  case $1 in --out) out=$2; shift;; --seed) seed=$2; shift;; --methods) method=$2; shift;; esac
+  shift
+done
+mkdir -p "$out/runs/pointer"
+echo "$seed" > "$out/runs/pointer/$method-seed$seed.csv"
+"""
+
+
+@pytest.fixture
+def stub(tmp_path):
+    py = tmp_path / "stub-python"
+    py.write_text(STUB)
+    py.chmod(0o755)
+    return py
+
+
+def _run(stub, out, tag, seed, *specs):
+    env = dict(os.environ, SKIP_INSTALL="1", PY=str(stub), OUT=str(out), TAG=tag,
+               COMPARE_ARGS=f"--gpu-sized --seed {seed}", PATH="/usr/bin:/bin")
+    return subprocess.Popen(["bash", "experiments/gpu_pieces.sh", *specs], cwd=REPO, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def _members(tgz):
+    with tarfile.open(tgz) as t:
+        return sorted(m.name for m in t.getmembers() if m.isfile())
+
+
+def test_two_tagged_invocations_share_a_call_without_mixing_their_pieces(stub, tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    a = _run(stub, out, "s3", 3, "pointer:hvat_sac_m4:60")
+    b = _run(stub, out, "s4", 4, "pointer:sac:60", "pointer:hvat_sac_m4:60")
+    for p in (a, b):
+        log, _ = p.communicate(timeout=60)
+        assert p.returncode == 0, log
+    assert _members(out / "piecess3.tgz") == [
+        "manifest.txt", "pointer-hvat_sac_m4.log", "runs/pointer/hvat_sac_m4-seed3.csv"]
+    assert _members(out / "piecess4.tgz") == [
+        "manifest.txt", "pointer-hvat_sac_m4.log", "pointer-sac.log",
+        "runs/pointer/hvat_sac_m4-seed4.csv", "runs/pointer/sac-seed4.csv"]
+    card4 = (out / "cards4.txt").read_text()
+    assert "pointer sac rc=0" in card4 and "pointer hvat_sac_m4 rc=0" in card4
+    assert "rc=0" in (out / "cards3.txt").read_text()
+    assert not (out / "pieces.tgz").exists()
+
+
+def test_untagged_run_keeps_the_old_names_and_a_cut_piece_reports_its_limit(tmp_path):
+    slow = tmp_path / "slow-python"
+    slow.write_text("#!/usr/bin/env bash\nsleep 5\n")
+    slow.chmod(0o755)
+    out = tmp_path / "out"
+    out.mkdir()
+    env = dict(os.environ, SKIP_INSTALL="1", PY=str(slow), OUT=str(out), PATH="/usr/bin:/bin")
+    env.pop("TAG", None)
+    r = subprocess.run(["bash", "experiments/gpu_pieces.sh", "reach:sac:1"], cwd=REPO, env=env,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert (out / "pieces.tgz").exists()
+    assert "reach sac rc=124" in (out / "card.txt").read_text()
