@@ -40,9 +40,10 @@ PY=${PY:-python3}
 export PYTHONPATH=/tmp/site:$PWD XLA_PYTHON_CLIENT_PREALLOCATE=false
 unset MUJOCO_GL
 # W / TAG let two invocations with different COMPARE_ARGS (root seeds) share one call:
-# each has its own work folder, tarball ($OUT/pieces$TAG.tgz) and card$TAG.txt
+# each has its own work folder ($PIECES_DIR$TAG), tarball ($OUT/pieces$TAG.tgz) and card$TAG.txt;
+# PIECES_DIR (default /tmp/pieces) moves the work folders (the tests do)
 TAG=${TAG:-}
-W=/tmp/pieces$TAG
+W=${PIECES_DIR:-/tmp/pieces}$TAG
 # a warm device machine keeps /tmp between calls: without this, `compare` would reuse the last
 # call's csvs ("reusing /tmp/pieces/runs/...") and train nothing (session 43)
 rm -rf "$W"

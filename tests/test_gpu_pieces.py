@@ -33,6 +33,7 @@ def stub(tmp_path):
 
 def _run(stub, out, tag, seed, *specs):
     env = dict(os.environ, SKIP_INSTALL="1", PY=str(stub), OUT=str(out), TAG=tag,
+               PIECES_DIR=str(out.parent / "work"),
                COMPARE_ARGS=f"--gpu-sized --seed {seed}", PATH="/usr/bin:/bin")
     return subprocess.Popen(["bash", "experiments/gpu_pieces.sh", *specs], cwd=REPO, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -68,7 +69,8 @@ def test_untagged_run_keeps_the_old_names_and_a_cut_piece_reports_its_limit(tmp_
     slow.chmod(0o755)
     out = tmp_path / "out"
     out.mkdir()
-    env = dict(os.environ, SKIP_INSTALL="1", PY=str(slow), OUT=str(out), PATH="/usr/bin:/bin")
+    env = dict(os.environ, SKIP_INSTALL="1", PY=str(slow), OUT=str(out), PATH="/usr/bin:/bin",
+               PIECES_DIR=str(tmp_path / "work"))
     env.pop("TAG", None)
     r = subprocess.run(["bash", "experiments/gpu_pieces.sh", "reach:sac:1"], cwd=REPO, env=env,
                        capture_output=True, text=True, timeout=60)
