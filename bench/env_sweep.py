@@ -14,7 +14,12 @@ random actions); the variants change only how one control step runs its ``sim_su
 * ``raw``: no env at all, only ``d.ctrl`` set from the action and the ``fori_loop`` of
   ``mjx.step`` (what MJX itself costs at this size: the bound under the env's own work of
   kinematics for the observation, reward, NaN guard and auto-reset). Its "observation" is
-  ``qpos``, so its difference column is not comparable.
+  ``qpos``, so its difference column is not comparable;
+* ``substep``: one vmapped ``mjx.step`` alone (one physics sub-step, no loop), with the number
+  of kernels its compiled program launches (``kernels``: fusion and custom-call sites, counted
+  in the compiled HLO text; a proxy, a few plain ops may launch kernels too) and the time per
+  kernel (``us_per_kernel``): on a GPU, a step bound by its kernel count sits near a few
+  microseconds a kernel whatever the batch. Its ``control_steps_per_s`` is sub-steps/s.
 
 Each row records the final observations' largest difference to the first variant of its task
 and size (0 when the variants compute the same thing) and is printed as one JSON line as soon
@@ -29,6 +34,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import sys
 from pathlib import Path
 
@@ -74,6 +80,24 @@ def _raw_time(env, n: int, steps: int):
     return t, rollout(d0, acts)
 
 
+def count_kernels(compiled_text: str) -> int:
+    """Fusion and custom-call sites in a compiled HLO module's text (kernel launches, roughly).
+
+    Fused computations hold plain ops, so only the call sites (``= ... fusion(`` and
+    ``custom-call(``) are counted, wherever they sit (entry or loop bodies)."""
+    return len(re.findall(r"\b(?:fusion|custom-call)\(", compiled_text))
+
+
+def _substep_time(env, n: int):
+    """One vmapped ``mjx.step`` from the reset states: (timing, qpos, kernel count)."""
+    hand = env.hand
+    _, st0, _ = make_rollout(env, n, 1)
+    step = jax.jit(jax.vmap(lambda d: mjx.step(hand.mx, d)))
+    kernels = count_kernels(step.lower(st0.data).compile().as_text())
+    t = time_fn(lambda: step(st0.data).qpos, warmup=1, repeats=20)
+    return t, step(st0.data).qpos, kernels
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--tasks", default="reach,pointer")
@@ -83,9 +107,9 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     variants = args.variants.split(",")
-    unknown = sorted(set(variants) - {"fori", "unroll", "raw"})
+    unknown = sorted(set(variants) - {"fori", "unroll", "raw", "substep"})
     if unknown:
-        raise SystemExit(f"unknown variant(s) {unknown} (choose from fori, unroll, raw)")
+        raise SystemExit(f"unknown variant(s) {unknown} (choose from fori, unroll, raw, substep)")
 
     import dexjax.envs as E
 
@@ -98,13 +122,19 @@ def main(argv=None) -> int:
                 env = E.make(task)
                 if variant == "unroll":
                     env.hand.control_step = _unrolled(env.hand)
-                t, obs = (_raw_time if variant == "raw" else _rollout_time)(env, n, STEPS)
+                extra = {}
+                if variant == "substep":
+                    t, obs, k = _substep_time(env, n)
+                    extra = {"kernels": k, "us_per_kernel": t["median_s"] / k * 1e6}
+                else:
+                    t, obs = (_raw_time if variant == "raw" else _rollout_time)(env, n, STEPS)
+                steps = 1 if variant == "substep" else STEPS
                 diff = None
-                if variant != "raw":
+                if variant not in ("raw", "substep"):
                     first = obs if first is None else first
                     diff = float(jnp.max(jnp.abs(obs - first)))
-                r = {"task": task, "envs": n, "variant": variant, "steps": STEPS, **t,
-                     "control_steps_per_s": n * STEPS / t["median_s"],
+                r = {"task": task, "envs": n, "variant": variant, "steps": steps, **t, **extra,
+                     "control_steps_per_s": n * steps / t["median_s"],
                      "max_obs_diff_vs_first": diff,
                      "xla_flags": flags, "device": jax.devices()[0].device_kind}
                 print(json.dumps(r), flush=True)

@@ -50,6 +50,38 @@ def test_env_sweep_rejects_unknown_variants_before_building_an_env():
         env_sweep.main(["--variants", "fori,warp9", "--tasks", "reach", "--sizes", "1"])
 
 
+def test_env_sweep_counts_kernel_call_sites_not_the_ops_inside_fusions():
+    from bench import env_sweep
+
+    hlo = """
+%fused_computation (p0: f32[4]) -> f32[4] {
+  %p0 = f32[4]{0} parameter(0)
+  ROOT %add = f32[4]{0} add(f32[4]{0} %p0, f32[4]{0} %p0)
+}
+ENTRY %main (x: f32[4]) -> f32[4] {
+  %x = f32[4]{0} parameter(0)
+  %fusion = f32[4]{0} fusion(f32[4]{0} %x), kind=kLoop, calls=%fused_computation
+  %fusion.1 = f32[4]{0} fusion(f32[4]{0} %fusion), kind=kLoop, calls=%fused_computation
+  ROOT %custom-call = f32[4]{0} custom-call(f32[4]{0} %fusion.1), custom_call_target="x"
+}"""
+    assert env_sweep.count_kernels(hlo) == 3
+
+
+def test_env_sweep_substep_row_times_one_physics_step_and_counts_its_kernels(tmp_path):
+    """The ``substep`` variant end to end on 2 envs: one row, a positive kernel count, its
+    time per kernel consistent with the median, and the JSON written."""
+    import json
+
+    from bench import env_sweep
+
+    assert env_sweep.main(["--tasks", "reach", "--sizes", "2", "--variants", "substep",
+                           "--out", str(tmp_path)]) == 0
+    (row,) = json.loads((tmp_path / "env_sweep-default.json").read_text())
+    assert row["variant"] == "substep" and row["steps"] == 1 and row["kernels"] > 10
+    assert row["us_per_kernel"] == pytest.approx(row["median_s"] / row["kernels"] * 1e6)
+    assert row["control_steps_per_s"] == pytest.approx(2 / row["median_s"])
+
+
 def test_sac_variants_ab_runs_both_layouts_and_restores_the_library(tmp_path):
     """``bench.sac_variants`` times the two twin-critic layouts (one row each, finite losses,
     JSON written) and leaves ``nets.TwinQNetwork`` as it found it."""
