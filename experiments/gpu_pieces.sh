@@ -50,6 +50,14 @@ rm -rf "$W"
 mkdir -p "$W/oracle"
 nvidia-smi --query-gpu=name --format=csv,noheader > "$OUT/card$TAG.txt" 2>&1 || echo cpu > "$OUT/card$TAG.txt"
 [ -z "${PARALLEL:-}" ] || echo "PARALLEL: $# pieces shared the card; walls are not clean timings" >> "$OUT/card$TAG.txt"
+# A persistent compile cache outside the work folder: a warm machine keeps /tmp between calls,
+# so a later piece of the same program (the same method on another root seed: only the
+# evaluation goals differ, and that program is small) skips the train step's compile
+# (on the CPU, a tiny reach SAC piece 73 s -> 40 s, its csv byte-identical to an uncached run).
+# Walls of pieces that hit it are not comparable with cold ones: card.txt says which.
+export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jax_cache}
+mkdir -p "$JAX_COMPILATION_CACHE_DIR"
+echo "compile cache $JAX_COMPILATION_CACHE_DIR: $(find "$JAX_COMPILATION_CACHE_DIR" -type f | wc -l) entries at start" >> "$OUT/card$TAG.txt"
 ORACLE_DIR=experiments/results/oracle
 
 piece() {  # task method limit
@@ -78,6 +86,7 @@ for spec in "$@"; do
 done
 wait
 find "$W" -name checkpoints -prune -o -name "*.png" -prune -o -name .start -o -type f -print \
-  | sed "s|^$W/||" > "$W/manifest.txt"
+  | sed "s|^$W/||" > "$W.manifest"  # listed outside $W first: the list is the same every run
+{ cat "$W.manifest"; echo manifest.txt; } > "$W/manifest.txt" && rm -f "$W.manifest"
 tar czf "$OUT/pieces$TAG.tgz" -C "$W" -T "$W/manifest.txt"
 cat "$OUT/card$TAG.txt"

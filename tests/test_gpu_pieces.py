@@ -34,6 +34,7 @@ def stub(tmp_path):
 def _run(stub, out, tag, seed, *specs):
     env = dict(os.environ, SKIP_INSTALL="1", PY=str(stub), OUT=str(out), TAG=tag,
                PIECES_DIR=str(out.parent / "work"),
+               JAX_COMPILATION_CACHE_DIR=str(out.parent / "cache"),
                COMPARE_ARGS=f"--gpu-sized --seed {seed}", PATH="/usr/bin:/bin")
     return subprocess.Popen(["bash", "experiments/gpu_pieces.sh", *specs], cwd=REPO, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -60,6 +61,7 @@ def test_two_tagged_invocations_share_a_call_without_mixing_their_pieces(stub, t
     card4 = (out / "cards4.txt").read_text()
     assert "pointer sac rc=0" in card4 and "pointer hvat_sac_m4 rc=0" in card4
     assert "rc=0" in (out / "cards3.txt").read_text()
+    assert "compile cache" in card4 and (out.parent / "cache").is_dir()
     assert not (out / "pieces.tgz").exists()
 
 
@@ -70,7 +72,7 @@ def test_untagged_run_keeps_the_old_names_and_a_cut_piece_reports_its_limit(tmp_
     out = tmp_path / "out"
     out.mkdir()
     env = dict(os.environ, SKIP_INSTALL="1", PY=str(slow), OUT=str(out), PATH="/usr/bin:/bin",
-               PIECES_DIR=str(tmp_path / "work"))
+               PIECES_DIR=str(tmp_path / "work"), JAX_COMPILATION_CACHE_DIR=str(tmp_path / "c"))
     env.pop("TAG", None)
     r = subprocess.run(["bash", "experiments/gpu_pieces.sh", "reach:sac:1"], cwd=REPO, env=env,
                        capture_output=True, text=True, timeout=60)
