@@ -17,9 +17,10 @@ random actions); the variants change only how one control step runs its ``sim_su
   ``qpos``, so its difference column is not comparable;
 * ``substep``: one vmapped ``mjx.step`` alone (one physics sub-step, no loop), with the number
   of kernels its compiled program launches (``kernels``: fusion and custom-call sites, counted
-  in the compiled HLO text; a proxy, a few plain ops may launch kernels too) and the time per
-  kernel (``us_per_kernel``): on a GPU, a step bound by its kernel count sits near a few
-  microseconds a kernel whatever the batch. Its ``control_steps_per_s`` is sub-steps/s.
+  in the compiled HLO text: static sites, so a loop body's kernels (the constraint solver's)
+  count once though they run once a trip; a few plain ops may launch kernels too) and the
+  time per site (``us_per_kernel``): on a GPU, a step bound by its kernel count sits near a
+  few microseconds a kernel whatever the batch. Its ``control_steps_per_s`` is sub-steps/s.
 
 Each row records the final observations' largest difference to the first variant of its task
 and size (0 when the variants compute the same thing) and is printed as one JSON line as soon
