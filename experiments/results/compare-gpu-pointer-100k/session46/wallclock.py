@@ -1,7 +1,10 @@
-"""Wall-clock to a normalised pointer score on the card (issue 8: "pointer to 0.9 in <= 5 min").
+"""Wall-clock to a normalised score on the card (issue 8: "reach to 0.9 in <= 60 s, pointer in
+<= 5 min").
 
 For every complete `--gpu-sized` pointer piece of sessions 43-46 whose root seed has an
-oracle (root seeds 0-3), and for each of its 5 vmapped seeds, the first evaluation at or above
+oracle (root seeds 0-3), or with `--task reach` every HVAT-SAC piece of
+`compare-gpu-reach-100k` that kept its metrics (sessions 10-11, root seed 0), and for each of
+its 5 vmapped seeds, the first evaluation at or above
 the score (normalised with the root seed's CPU-computed oracle and the piece's own random
 return) and the wall time to it, bracketed: **low** = the training chunks' own seconds up to
 and including that chunk (`train/chunk_seconds`: the first chunk includes the train step's
@@ -10,7 +13,8 @@ the call's `card*.txt` minus all its chunk seconds: process start, imports, the 
 and every evaluation with their compiles), as if all of it came before the crossing. The
 true wall to the crossing lies in between. Pieces that shared the card ran slower than alone.
 
-    python experiments/results/compare-gpu-pointer-100k/session46/wallclock.py [--score 0.9]
+    python experiments/results/compare-gpu-pointer-100k/session46/wallclock.py \
+        [--task reach|pointer] [--score 0.9]
 """
 import argparse
 import json
@@ -23,6 +27,8 @@ HERE = pathlib.Path(__file__).resolve().parent
 ROOT = HERE.parent
 ORACLES = ROOT.parent / "oracle"
 H512 = "hvat_sac_angle_chi0_h512_m4_diag"
+REACH = ROOT.parent / "compare-gpu-reach-100k/train_metrics"
+REACH_PIECES = [(0, m, REACH) for m in ("hvat_sac_m4", "hvat_sac_diag", "hvat_sac_hf10")]
 PIECES = [  # (root seed, method, folder holding the run and its card files)
     (0, "sac", ROOT / "session43/rootseed0/train_metrics"),
     (0, "hvat_sac_m4", ROOT / "session43/rootseed0/train_metrics"),
@@ -38,26 +44,26 @@ PIECES = [  # (root seed, method, folder holding the run and its card files)
 ]
 
 
-def metrics_path(folder, method):
-    flat = folder / f"train_runs__pointer-{method}__metrics.jsonl"  # session 43's layout
-    return flat if flat.exists() else folder / f"train_runs/pointer-{method}/metrics.jsonl"
+def metrics_path(folder, method, task="pointer"):
+    flat = folder / f"train_runs__{task}-{method}__metrics.jsonl"  # sessions 10-11, 43
+    return flat if flat.exists() else folder / f"train_runs/{task}-{method}/metrics.jsonl"
 
 
-def card_wall(folder, method):
+def card_wall(folder, method, task="pointer"):
     """The piece's wall (s) and card from the last finished (rc=0) line of its card files."""
     wall, card = None, None
     for f in sorted(folder.glob("card*.txt")):
         for line in f.read_text().splitlines():
             if line.startswith("NVIDIA"):
                 name = line
-            m = re.fullmatch(rf"pointer {re.escape(method)} rc=0 wall=(\d+)s", line)
+            m = re.fullmatch(rf"{task} {re.escape(method)} rc=0 wall=(\d+)s", line)
             if m:
                 wall, card = float(m.group(1)), name
     return wall, card
 
 
-def oracle_return(root_seed):
-    (path,) = ORACLES.glob(f"pointer_seed{root_seed}_E16_L500_H10_it20_*.json")
+def oracle_return(root_seed, task="pointer"):
+    (path,) = ORACLES.glob(f"{task}_seed{root_seed}_E16_L500_H10_it20_*.json")
     return json.loads(path.read_text())["return"]
 
 
@@ -78,15 +84,17 @@ def crossings(rows, oracle, score):
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--score", type=float, default=0.9)
-    score = ap.parse_args().score
+    ap.add_argument("--task", choices=("pointer", "reach"), default="pointer")
+    args = ap.parse_args()
+    score, task = args.score, args.task
     print(f"| root seed | method | card, piece wall | seeds reaching {score} | env steps "
           "(median) | wall to it, low-high (median over those seeds) | max over seeds, high |")
     print("|---|---|---|---|---|---|---|")
-    for root, method, folder in PIECES:
-        rows = [json.loads(line) for line in metrics_path(folder, method).open()]
-        wall, card = card_wall(folder, method)
+    for root, method, folder in (REACH_PIECES if task == "reach" else PIECES):
+        rows = [json.loads(line) for line in metrics_path(folder, method, task).open()]
+        wall, card = card_wall(folder, method, task)
         overhead = wall - sum(r["train/chunk_seconds"] for r in rows)
-        hits = [c for c in crossings(rows, oracle_return(root), score) if c is not None]
+        hits = [c for c in crossings(rows, oracle_return(root, task), score) if c is not None]
         if not hits:
             print(f"| {root} | {method} | {card}, {wall:.0f} s | 0 of 5 | - | - | - |")
             continue
