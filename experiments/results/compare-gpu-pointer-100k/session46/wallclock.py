@@ -4,9 +4,9 @@
 For every complete `--gpu-sized` pointer piece of sessions 43-46 whose root seed has an
 oracle (root seeds 0-3), or with `--task reach` every HVAT-SAC piece of
 `compare-gpu-reach-100k` that kept its metrics (sessions 10-11, root seed 0), and for each of
-its 5 vmapped seeds, the first evaluation at or above
-the score (normalised with the root seed's CPU-computed oracle and the piece's own random
-return) and the wall time to it, bracketed: **low** = the training chunks' own seconds up to
+its 5 vmapped seeds, the first evaluation at or above the score (normalised with the root
+seed's oracle, computed on the CPU for pointer, and the piece's own random return) and the
+wall time to it, bracketed: **low** = the training chunks' own seconds up to
 and including that chunk (`train/chunk_seconds`: the first chunk includes the train step's
 compile, evaluations excluded); **high** = low + everything else the piece spent (its wall in
 the call's `card*.txt` minus all its chunk seconds: process start, imports, the random-policy
