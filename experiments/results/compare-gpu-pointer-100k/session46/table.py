@@ -15,17 +15,10 @@ import pathlib
 import numpy as np
 
 HERE = pathlib.Path(__file__).resolve().parent
-
-
-def _module(name, path):
-    spec = importlib.util.spec_from_file_location(name, path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-s43 = _module("s43", HERE.parent / "session43/table.py")
-s44 = _module("s44", HERE.parent / "session44/table.py")
+_spec = importlib.util.spec_from_file_location("s44", HERE.parent / "session44/table.py")
+s44 = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(s44)
+s43 = s44.s43  # the loaders and study paths, as session 44 uses them
 RUNS = dict(s44.RUNS)
 RUNS["SAC s3"] = s43.study(3) / "sac.csv"
 RUNS["h512 m4 s3"] = s43.study(3) / "hvat_sac_angle_chi0_h512_m4_diag.csv"
