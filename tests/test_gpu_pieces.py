@@ -31,11 +31,19 @@ def stub(tmp_path):
     return py
 
 
-def _run(stub, out, tag, seed, *specs):
-    env = dict(os.environ, SKIP_INSTALL="1", PY=str(stub), OUT=str(out), TAG=tag,
+def _env(py, out, **extra):
+    """The script's environment: no install, the stub python, work folders and the compile
+    cache beside ``out`` (never /tmp/pieces), no nvidia-smi on PATH."""
+    env = dict(os.environ, SKIP_INSTALL="1", PY=str(py), OUT=str(out), PATH="/usr/bin:/bin",
                PIECES_DIR=str(out.parent / "work"),
-               JAX_COMPILATION_CACHE_DIR=str(out.parent / "cache"),
-               COMPARE_ARGS=f"--gpu-sized --seed {seed}", PATH="/usr/bin:/bin")
+               JAX_COMPILATION_CACHE_DIR=str(out.parent / "cache"), **extra)
+    if "TAG" not in extra:
+        env.pop("TAG", None)
+    return env
+
+
+def _run(stub, out, tag, seed, *specs):
+    env = _env(stub, out, TAG=tag, COMPARE_ARGS=f"--gpu-sized --seed {seed}")
     return subprocess.Popen(["bash", "experiments/gpu_pieces.sh", *specs], cwd=REPO, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
@@ -71,10 +79,8 @@ def test_untagged_run_keeps_the_old_names_and_a_cut_piece_reports_its_limit(tmp_
     slow.chmod(0o755)
     out = tmp_path / "out"
     out.mkdir()
-    env = dict(os.environ, SKIP_INSTALL="1", PY=str(slow), OUT=str(out), PATH="/usr/bin:/bin",
-               PIECES_DIR=str(tmp_path / "work"), JAX_COMPILATION_CACHE_DIR=str(tmp_path / "c"))
-    env.pop("TAG", None)
-    r = subprocess.run(["bash", "experiments/gpu_pieces.sh", "reach:sac:1"], cwd=REPO, env=env,
+    r = subprocess.run(["bash", "experiments/gpu_pieces.sh", "reach:sac:1"], cwd=REPO,
+                       env=_env(slow, out),
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stdout + r.stderr
     assert (out / "pieces.tgz").exists()
