@@ -39,7 +39,7 @@ def test_train_from_config_ppo_tiny(tmp_path):
     assert [h["env_steps"] for h in res.history] == [32, 64]
     last = res.history[-1]
     for k in ("eval/return", "eval/return/seed0", "eval/return/seed1", "eval/random_return",
-              "eval/distance_final", "train/episode_return"):
+              "eval/distance_final", "train/episode_return", "train/wall_seconds"):
         assert k in last, k
     assert math.isfinite(last["eval/return"])
     np.testing.assert_allclose(last["eval/return"],

@@ -464,6 +464,11 @@ def test_switch_smoke(tmp_path, hvat, chi, seeds):
     last = res.history[-1]
     assert np.isfinite(last["eval/return"])
     assert all(np.isfinite(v) for k, v in last.items() if k.startswith("agent/"))
+    # wall-clock to each row (issue 8's time-to-score): grows, and covers the chunks' own time
+    wall = [h["train/wall_seconds"] for h in res.history]
+    assert all(b > a for a, b in zip(wall, wall[1:]))
+    assert all(w >= c for w, c in zip(wall, np.cumsum([h["train/chunk_seconds"]
+                                                        for h in res.history])))
     assert (res.run_dir / "metrics.jsonl").exists() and (res.run_dir / "config.json").exists()
     assert (res.run_dir / "learning_curve.png").exists()
     assert res.state.seeds.episode_return.shape == (seeds, cfg.train.num_envs)

@@ -199,7 +199,14 @@ def train(cfg: Config, resume: str | None = None) -> TrainResult:
       resume: a run folder written by an earlier call; training continues from its last
         valid checkpoint. ``cfg`` must equal the stored config except for
         ``train.total_env_steps`` (which may grow to extend the run).
+
+    Each history row has ``train/chunk_seconds`` (the chunk's training alone, its compile
+    included in the first) and ``train/wall_seconds``: seconds from this call's start to the
+    end of that row's chunk, its evaluation included (so the wall-clock to a score is the
+    ``train/wall_seconds`` of the first row that reaches it; a resumed call counts from its
+    own start).
     """
+    wall_start = time.perf_counter()
     cfg.validate()
     if cfg.train.agent == "ppo":
         from dexjax.train.onpolicy import train_from_config
@@ -273,6 +280,7 @@ def train(cfg: Config, resume: str | None = None) -> TrainResult:
                 row.update(ev.summarize(eval_metrics))
                 if video and main:
                     _write_video(cfg, eval_env, qpos[0], run_dir / "videos" / f"{env_steps}.gif")
+            row["train/wall_seconds"] = time.perf_counter() - wall_start
             history.append(row)
             logger.log(env_steps, row)
             logger.progress(env_steps, {"return": row.get("eval/return",

@@ -160,6 +160,7 @@ def train_from_config(cfg) -> Any:
     """
     import json
 
+    wall_start = time.perf_counter()  # train/wall_seconds, as in dexjax.train.loop.train
     from dexjax import envs
     from dexjax.envs.wrappers import AutoReset
     from dexjax.logging import RunLogger, plot_learning_curve
@@ -203,6 +204,7 @@ def train_from_config(cfg) -> Any:
                         "train/chunk_seconds": dt, "eval/random_return": random_return})
             if (chunk + 1) % t.eval_every == 0 or chunk == num_chunks - 1:
                 row.update(ev.summarize(evaluate(carry.agent)[0]))
+            row["train/wall_seconds"] = time.perf_counter() - wall_start
             history.append(row)
             logger.log(env_steps, row)
             logger.progress(env_steps, {"return": row.get("eval/return",

@@ -11,7 +11,11 @@ and including that chunk (`train/chunk_seconds`: the first chunk includes the tr
 compile, evaluations excluded); **high** = low + everything else the piece spent (its wall in
 the call's `card*.txt` minus all its chunk seconds: process start, imports, the random-policy
 and every evaluation with their compiles), as if all of it came before the crossing. The
-true wall to the crossing lies in between. Pieces that shared the card ran slower than alone.
+true wall to the crossing lies in between. Pieces run with code of session 47 or later record
+`train/wall_seconds` (seconds from `dexjax.train`'s start to the end of each row, evaluations
+included): for them low = that value at the crossing, high = low + the piece's wall outside
+`dexjax.train` (process start, imports, writing csvs), a much tighter bracket. Pieces that
+shared the card ran slower than alone.
 
     python experiments/results/compare-gpu-pointer-100k/session46/wallclock.py \
         [--task reach|pointer] [--score 0.9]
@@ -28,7 +32,10 @@ ROOT = HERE.parent
 ORACLES = ROOT.parent / "oracle"
 H512 = "hvat_sac_angle_chi0_h512_m4_diag"
 REACH = ROOT.parent / "compare-gpu-reach-100k/train_metrics"
-REACH_PIECES = [(0, m, REACH) for m in ("hvat_sac_m4", "hvat_sac_diag", "hvat_sac_hf10")]
+REACH_PIECES = [(0, m, REACH) for m in ("hvat_sac_m4", "hvat_sac_diag", "hvat_sac_hf10")] + [
+    # session 47: the same HVAT-SAC 4x piece at a 24 000-step budget, run twice on one
+    # H200 with a fresh compile cache: cold, then warm (every program from the cache)
+    (0, "hvat_sac_m4", REACH.parent / f"session47/{t}") for t in ("cold", "warm")]
 PIECES = [  # (root seed, method, folder holding the run and its card files)
     (0, "sac", ROOT / "session43/rootseed0/train_metrics"),
     (0, "hvat_sac_m4", ROOT / "session43/rootseed0/train_metrics"),
@@ -41,6 +48,9 @@ PIECES = [  # (root seed, method, folder holding the run and its card files)
     (2, H512, ROOT / "session44/rootseed2"),
     (3, "sac", ROOT / "session46/rootseed3"),
     (3, H512, ROOT / "session46/rootseed3"),
+    (3, "hvat_sac_m4", ROOT / "session47/rootseed3"),  # session 47: H200, alone, cold cache
+    (4, "hvat_sac_m4", ROOT / "session47/rootseed4/call2-hvat_sac_m4"),  # warm cache
+    (4, H512, ROOT / "session47/rootseed4/call3-h512"),  # cache warm from the 4x pieces only
 ]
 
 
@@ -68,7 +78,8 @@ def oracle_return(root_seed, task="pointer"):
 
 
 def crossings(rows, oracle, score):
-    """Per seed: (env steps, chunk seconds up to it) of the first evaluation >= score."""
+    """Per seed: (env steps, chunk seconds up to it, ``train/wall_seconds`` there or None)
+    of the first evaluation >= score."""
     seeds = sorted(k for k in rows[-1] if k.startswith("eval/return/seed"))
     out, elapsed = {}, 0.0
     for r in rows:
@@ -77,7 +88,7 @@ def crossings(rows, oracle, score):
             if k in r and k not in out:
                 norm = (r[k] - r["eval/random_return"]) / (oracle - r["eval/random_return"])
                 if norm >= score:
-                    out[k] = (r["env_steps"], elapsed)
+                    out[k] = (r["env_steps"], elapsed, r.get("train/wall_seconds"))
     return [out.get(k) for k in seeds]
 
 
@@ -93,8 +104,12 @@ def main():
     for root, method, folder in (REACH_PIECES if task == "reach" else PIECES):
         rows = [json.loads(line) for line in metrics_path(folder, method, task).open()]
         wall, card = card_wall(folder, method, task)
-        overhead = wall - sum(r["train/chunk_seconds"] for r in rows)
         hits = [c for c in crossings(rows, oracle_return(root, task), score) if c is not None]
+        if "train/wall_seconds" in rows[-1]:  # session 47 on: the wall inside train itself
+            overhead = wall - rows[-1]["train/wall_seconds"]
+            hits = [(h[0], h[2]) for h in hits]
+        else:
+            overhead = wall - sum(r["train/chunk_seconds"] for r in rows)
         if not hits:
             print(f"| {root} | {method} | {card}, {wall:.0f} s | 0 of 5 | - | - | - |")
             continue
