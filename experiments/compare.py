@@ -19,6 +19,10 @@ episodes (``experiments/oracle.py``, cached). Outputs under ``--out``
 - ``final_<task>.csv``: final raw return and normalised score, IQM + CI.
 - ``target_<task>.csv``: the issue's target check, HVAT-SAC / SAC step ratio per threshold
   and whether the CIs overlap.
+- ``wallclock_<task>.csv`` (pieces trained since session 47, whose JSON has
+  ``eval_wall_s``): seconds from each piece's process start to each seed's first evaluation
+  at or above each score, median seed / fastest / slowest, with the card; issue 8's
+  "reach to 0.9 in <= 60 s, pointer in <= 5 min" read off a study directly.
 - ``fig12_<task>.png`` (IQM learning curves with 95 % CI bands) and, on pointer,
   ``ablation_pointer.png`` / ``table5_ablation_pointer.csv`` for HVAT off (= plain SAC),
   GAN off (``dynamics.chi = 0``) and confidence weighting off.
@@ -57,6 +61,7 @@ import csv
 import dataclasses
 import json
 import math
+import os
 import shlex
 import sys
 import textwrap
@@ -282,6 +287,7 @@ def run_piece(task: str, method: str, args, budget: Budget, out: Path) -> Path:
                         out / "train_runs", checkpoint=args.checkpoint)
     set_aside(Path(cfg.train.run_dir) / cfg.train.run_name)  # a killed or --force'd earlier try
     print(f"[compare] {task}/{method}: training {args.seeds} seeds x {args.env_steps} env steps")
+    age = process_age_s()
     t0 = time.perf_counter()
     res = dexjax.train(cfg)
     wall = time.perf_counter() - t0
@@ -298,7 +304,14 @@ def run_piece(task: str, method: str, args, budget: Budget, out: Path) -> Path:
     write_diagnostics(res.history, csv_path.with_suffix(".diag.csv"))
     meta = {"task": task, "method": method, "seeds": args.seeds, "env_steps": args.env_steps,
             "budget": budget.name, "wall_s": wall, "device": jax.devices()[0].device_kind,
-            "run_dir": str(res.run_dir), "config": cfg.to_dict()}
+            "run_dir": str(res.run_dir), "config": cfg.to_dict(),
+            # the wall-clock to each evaluation: the process's age when dexjax.train started
+            # plus its train/wall_seconds there (wallclock_rows turns them into seconds to a
+            # score)
+            "process_age_at_train_s": age,
+            "eval_wall_s": [[int(r["env_steps"]), float(r["train/wall_seconds"])]
+                            for r in res.history
+                            if "eval/return" in r and "train/wall_seconds" in r]}
     csv_path.with_suffix(".json").write_text(json.dumps(meta, indent=2, default=str))
     return csv_path
 
@@ -317,6 +330,47 @@ def write_diagnostics(history: list[dict], path: Path) -> bool:
         for r in rows:
             w.writerow([int(r["env_steps"])] + [r.get(k, "") for k in keys])
     return True
+
+
+def process_age_s() -> float | None:
+    """Seconds since this process started (Linux ``/proc``; None where that is missing)."""
+    try:
+        # field 22 of /proc/self/stat (start time in clock ticks after boot); the fields
+        # after the ")" that closes the command name start at field 3
+        start = int(Path("/proc/self/stat").read_text().rsplit(")", 1)[1].split()[19])
+        uptime = float(Path("/proc/uptime").read_text().split()[0])
+        return uptime - start / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def wallclock_rows(steps, norm, eval_wall, thresholds, offset: float = 0.0) -> list[dict]:
+    """Wall-clock seconds for each seed to first reach each normalised score.
+
+    Args:
+      steps: ``[P]`` env steps of the evaluations; norm: ``[seeds, P]`` normalised scores.
+      eval_wall: ``[[env_steps, seconds], ...]``, the seconds from ``dexjax.train``'s start
+        to the end of each evaluation (``train/wall_seconds``); offset: seconds before it (the
+        process's age when training started), added to every figure.
+      thresholds: scores to reach.
+
+    Returns:
+      One dict a threshold: ``seconds_median`` (the median seed, a seed that never reaches
+      the score counting as infinitely slow, so it is ``inf`` when half or more never do),
+      ``seconds_min`` / ``seconds_max`` (fastest and slowest seed; ``inf`` max when any seed
+      never reaches it) and ``reached`` (fraction of seeds).
+    """
+    at = {int(s): float(w) for s, w in eval_wall}
+    rows = []
+    for th in thresholds:
+        first = stats.first_crossing(np.asarray(steps), np.asarray(norm), th)
+        secs = np.array([offset + at[int(f)] if math.isfinite(f) and int(f) in at else np.inf
+                         for f in first])
+        hit = secs[np.isfinite(secs)]
+        rows.append({"threshold": th, "seconds_median": float(np.median(secs)),
+                     "seconds_min": float(hit.min()) if hit.size else math.inf,
+                     "seconds_max": float(secs.max()), "reached": hit.size / secs.size})
+    return rows
 
 
 def load_piece(path: Path) -> tuple[np.ndarray, np.ndarray, float]:
@@ -358,9 +412,11 @@ def aggregate(task: str, methods, args, budget: Budget, out: Path, tag: str = ""
     cfg0 = method_config("sac", task, budget, args.seeds, args.env_steps, args.seed, out)
     orc = oracle_for(task, budget, args, cfg0)
     ep_len = cfg0.env.episode_length
-    curves, table, final = {}, [], []
+    curves, table, final, wallclock = {}, [], [], []
     for m, p in pieces.items():
         steps, ret, rnd = load_piece(p)
+        meta = json.loads(p.with_suffix(".json").read_text()) if p.with_suffix(
+            ".json").exists() else {}
         if abs(rnd - orc["random_return"]) > 1e-3 * max(1.0, abs(rnd)):
             print(f"[compare] warning: {task}/{m} random return {rnd:.3f} != oracle file's "
                   f"{orc['random_return']:.3f} (different eval episodes?)")
@@ -374,6 +430,10 @@ def aggregate(task: str, methods, args, budget: Budget, out: Path, tag: str = ""
                           "episodes_iqm": row["iqm"] / ep_len, "episodes_lo": row["lo"] / ep_len,
                           "episodes_hi": row["hi"] / ep_len, "reached": row["reached"],
                           "seeds": norm.shape[0]})
+        if meta.get("eval_wall_s"):  # pieces trained since session 47
+            wallclock += [{"task": task, "method": m, **r, "device": meta.get("device", "?")}
+                          for r in wallclock_rows(steps, norm, meta["eval_wall_s"], THRESHOLDS,
+                                                  meta.get("process_age_at_train_s") or 0.0)]
         fr = stats.stratified_bootstrap_ci(ret[:, -1], reps=args.reps)
         fn = stats.stratified_bootstrap_ci(norm[:, -1], reps=args.reps)
         final.append({"task": task, "method": m, "env_steps": int(steps[-1]),
@@ -390,7 +450,10 @@ def aggregate(task: str, methods, args, budget: Budget, out: Path, tag: str = ""
     target = _target(task, table) if not tag else []
     if target:
         _write_csv(out / f"target_{task}.csv", target)
-    return {"table": table, "final": final, "target": target, "oracle": orc}
+    if wallclock:
+        _write_csv(out / f"wallclock_{name}.csv", wallclock)
+    return {"table": table, "final": final, "target": target, "oracle": orc,
+            "wallclock": wallclock}
 
 
 def hvat_method(methods) -> str | None:
@@ -507,6 +570,19 @@ def write_markdown(results: dict, args, budget: Budget, out: Path) -> None:
             ret = _fmt(r["return_iqm"], r["return_lo"], r["return_hi"], 2)
             nrm = _fmt(r["normalized_iqm"], r["normalized_lo"], r["normalized_hi"], 3)
             md.append(f"| {r['method']} | {ret} | {nrm} |")
+        if res.get("wallclock"):
+            md += ["", "Wall-clock to each score, seconds from the piece's process start "
+                   "(training, evaluations and compiles included): median seed [fastest, "
+                   "slowest]; a timing of the card named, not of the method.", "",
+                   "| method | card | " + " | ".join(f"to {t}" for t in THRESHOLDS) + " |",
+                   "|---|---|" + "---|" * len(THRESHOLDS)]
+            bym = {}
+            for r in res["wallclock"]:
+                bym.setdefault((r["method"], r["device"]), {})[r["threshold"]] = r
+            for (m, dev), rr in bym.items():
+                md.append(f"| {m} | {dev} | " + " | ".join(
+                    _fmt(rr[t]["seconds_median"], rr[t]["seconds_min"], rr[t]["seconds_max"])
+                    + f" ({rr[t]['reached']:.0%})" for t in THRESHOLDS) + " |")
         md.append("")
     (out / "compare.md").write_text("\n".join(md) + "\n")
     print("\n".join(md))

@@ -127,6 +127,25 @@ def test_compare_and_report_tiny(tmp_path, oracle_cache):
         assert (out / f).exists(), f
     rows = (out / "table5_pointer.csv").read_text().splitlines()
     assert len(rows) == 1 + 3 * 4  # header + methods x thresholds
+    # wall-clock to each score: every piece records its evaluations' wall stamps
+    metas = {m: json.loads((out / f"runs/pointer/{m}.json").read_text())
+             for m in ("hvat_sac", "sac", "ppo")}
+    for meta in metas.values():
+        assert meta["process_age_at_train_s"] > 0
+        stamps = meta["eval_wall_s"]
+        assert [s for s, _ in stamps] == [int(s) for s in np.unique(
+            [int(r["env_steps"]) for r in csv.DictReader(open(
+                out / f"runs/pointer/{meta['method']}.csv"))])]  # one stamp an evaluation
+        assert all(b[1] > a[1] > 0 for a, b in zip(stamps, stamps[1:]))
+    wall = list(csv.DictReader(open(out / "wallclock_pointer.csv")))
+    assert len(wall) == 3 * 4
+    for r in wall:  # a reached score's seconds lie inside its piece's evaluation stamps
+        meta = metas[r["method"]]
+        lo = meta["process_age_at_train_s"] + meta["eval_wall_s"][0][1]
+        hi = meta["process_age_at_train_s"] + meta["eval_wall_s"][-1][1]
+        if float(r["reached"]) > 0:
+            assert lo - 1e-6 <= float(r["seconds_min"]) <= hi + 1e-6
+    assert "Wall-clock to each score" in (out / "compare.md").read_text()
     md = report.build(out, tmp_path / "nofig14", tmp_path / "RESULTS.md")
     assert "Tiny smoke budget" in md and "Table 5" in md
     both = report.build_many([out, out], tmp_path / "nofig14", tmp_path / "R2.md")
@@ -585,6 +604,40 @@ def test_compare_variant_overrides_after_the_budget(tmp_path, monkeypatch):
         for n in ("hvat_sac_h3", "hvat_sac_h5"):
             C.METHODS.pop(n, None), C.LABELS.pop(n, None), C.VARIANTS.pop(n, None)
             C.ABLATION_LABELS.pop(n, None)
+
+
+def test_wallclock_rows_on_hand_made_curves():
+    """Seconds to a score: the first crossing's evaluation stamp plus the offset; the median
+    seed counts a seed that never reaches as infinitely slow."""
+    from experiments import compare
+
+    steps = np.array([100, 200, 300])
+    norm = np.array([[0.3, 0.6, 0.95],   # 0.25 at 100, 0.5 at 200, 0.9 at 300
+                     [0.1, 0.3, 0.55],   # 0.25 at 200, 0.5 at 300, never 0.9
+                     [0.5, 0.2, 0.92]])  # 0.25 and 0.5 at 100 (later dip ignored), 0.9 at 300
+    eval_wall = [[100, 10.0], [200, 25.0], [300, 40.0]]
+    rows = {r["threshold"]: r for r in compare.wallclock_rows(
+        steps, norm, eval_wall, (0.25, 0.5, 0.9), offset=5.0)}
+    assert rows[0.25] == {"threshold": 0.25, "seconds_median": 15.0, "seconds_min": 15.0,
+                          "seconds_max": 30.0, "reached": 1.0}
+    assert rows[0.5]["seconds_median"] == 30.0 and rows[0.5]["seconds_max"] == 45.0
+    r9 = rows[0.9]
+    assert (r9["seconds_median"], r9["seconds_min"], r9["seconds_max"]) == (45.0, 45.0, math.inf)
+    assert r9["reached"] == 2 / 3
+    # two of three never reaching: the median seed never does
+    assert compare.wallclock_rows(steps, norm[1:2].repeat(2, 0).tolist() + [norm[0].tolist()],
+                                  eval_wall, (0.9,))[0]["seconds_median"] == math.inf
+
+
+def test_process_age_of_a_fresh_process():
+    """A process that sleeps 1 s before asking is 1 s old (plus its start-up), not older."""
+    import subprocess
+
+    code = ("import time; time.sleep(1.0); from experiments.compare import process_age_s; "
+            "print(process_age_s())")
+    age = float(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                               check=True, cwd=Path(__file__).parent.parent).stdout)
+    assert 1.0 <= age < 30.0
 
 
 def test_write_diagnostics_keeps_only_rows_with_hvat_diag(tmp_path):
