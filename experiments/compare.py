@@ -20,8 +20,9 @@ episodes (``experiments/oracle.py``, cached). Outputs under ``--out``
 - ``target_<task>.csv``: the issue's target check, HVAT-SAC / SAC step ratio per threshold
   and whether the CIs overlap.
 - ``wallclock_<task>.csv`` (pieces trained since session 47, whose JSON has
-  ``eval_wall_s``): seconds from each piece's process start to each seed's first evaluation
-  at or above each score, median seed / fastest / slowest, with the card; issue 8's
+  ``eval_wall_s``): seconds from each piece's start (its process's start for the first piece
+  a process trains, as in ``experiments/gpu_pieces.sh``) to each seed's first evaluation at
+  or above each score, median seed / fastest / slowest, with the card; issue 8's
   "reach to 0.9 in <= 60 s, pointer in <= 5 min" read off a study directly.
 - ``fig12_<task>.png`` (IQM learning curves with 95 % CI bands) and, on pointer,
   ``ablation_pointer.png`` / ``table5_ablation_pointer.csv`` for HVAT off (= plain SAC),
@@ -279,6 +280,7 @@ def run_piece(task: str, method: str, args, budget: Budget, out: Path) -> Path:
 
     import dexjax
 
+    piece_start = time.perf_counter()
     csv_path = out / "runs" / task / f"{method}.csv"
     if csv_path.exists() and not args.force:
         print(f"[compare] {task}/{method}: reusing {csv_path}")
@@ -287,7 +289,12 @@ def run_piece(task: str, method: str, args, budget: Budget, out: Path) -> Path:
                         out / "train_runs", checkpoint=args.checkpoint)
     set_aside(Path(cfg.train.run_dir) / cfg.train.run_name)  # a killed or --force'd earlier try
     print(f"[compare] {task}/{method}: training {args.seeds} seeds x {args.env_steps} env steps")
+    # Seconds before training: the first piece a process trains pays the process's start-up
+    # (imports, reading the oracle file); a later piece of the same process (one `compare`
+    # call training several methods) counts from its own start, not from the earlier pieces.
     age = process_age_s()
+    overhead = age if not _TRAINED_IN_PROCESS else time.perf_counter() - piece_start
+    _TRAINED_IN_PROCESS.append(method)
     t0 = time.perf_counter()
     res = dexjax.train(cfg)
     wall = time.perf_counter() - t0
@@ -305,10 +312,9 @@ def run_piece(task: str, method: str, args, budget: Budget, out: Path) -> Path:
     meta = {"task": task, "method": method, "seeds": args.seeds, "env_steps": args.env_steps,
             "budget": budget.name, "wall_s": wall, "device": jax.devices()[0].device_kind,
             "run_dir": str(res.run_dir), "config": cfg.to_dict(),
-            # the wall-clock to each evaluation: the process's age when dexjax.train started
-            # plus its train/wall_seconds there (wallclock_rows turns them into seconds to a
-            # score)
-            "process_age_at_train_s": age,
+            # the wall-clock to each evaluation: the seconds before dexjax.train started plus
+            # its train/wall_seconds there (wallclock_rows turns them into seconds to a score)
+            "process_age_at_train_s": age, "start_overhead_s": overhead,
             "eval_wall_s": [[int(r["env_steps"]), float(r["train/wall_seconds"])]
                             for r in res.history
                             if "eval/return" in r and "train/wall_seconds" in r]}
@@ -330,6 +336,9 @@ def write_diagnostics(history: list[dict], path: Path) -> bool:
         for r in rows:
             w.writerow([int(r["env_steps"])] + [r.get(k, "") for k in keys])
     return True
+
+
+_TRAINED_IN_PROCESS: list[str] = []  # methods run_piece has trained in this process
 
 
 def process_age_s() -> float | None:
@@ -433,7 +442,7 @@ def aggregate(task: str, methods, args, budget: Budget, out: Path, tag: str = ""
         if meta.get("eval_wall_s"):  # pieces trained since session 47
             wallclock += [{"task": task, "method": m, **r, "device": meta.get("device", "?")}
                           for r in wallclock_rows(steps, norm, meta["eval_wall_s"], THRESHOLDS,
-                                                  meta.get("process_age_at_train_s") or 0.0)]
+                                                  meta.get("start_overhead_s") or 0.0)]
         fr = stats.stratified_bootstrap_ci(ret[:, -1], reps=args.reps)
         fn = stats.stratified_bootstrap_ci(norm[:, -1], reps=args.reps)
         final.append({"task": task, "method": m, "env_steps": int(steps[-1]),
@@ -571,8 +580,9 @@ def write_markdown(results: dict, args, budget: Budget, out: Path) -> None:
             nrm = _fmt(r["normalized_iqm"], r["normalized_lo"], r["normalized_hi"], 3)
             md.append(f"| {r['method']} | {ret} | {nrm} |")
         if res.get("wallclock"):
-            md += ["", "Wall-clock to each score, seconds from the piece's process start "
-                   "(training, evaluations and compiles included): median seed [fastest, "
+            md += ["", "Wall-clock to each score, seconds from the piece's start (the process's "
+                   "start for a process's first piece; training, evaluations and compiles "
+                   "included): median seed [fastest, "
                    "slowest]; a timing of the card named, not of the method.", "",
                    "| method | card | " + " | ".join(f"to {t}" for t in THRESHOLDS) + " |",
                    "|---|---|" + "---|" * len(THRESHOLDS)]

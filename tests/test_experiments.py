@@ -139,10 +139,18 @@ def test_compare_and_report_tiny(tmp_path, oracle_cache):
         assert all(b[1] > a[1] > 0 for a, b in zip(stamps, stamps[1:]))
     wall = list(csv.DictReader(open(out / "wallclock_pointer.csv")))
     assert len(wall) == 3 * 4
+    # the first piece the process trained counts the process's start-up, the later ones
+    # only their own (not the earlier pieces' training)
+    first = [m for m, meta in metas.items()
+             if meta["start_overhead_s"] == meta["process_age_at_train_s"]]
+    assert len(first) == 1
+    later_ages = [meta["process_age_at_train_s"] for m, meta in metas.items() if m not in first]
+    assert min(later_ages) > metas[first[0]]["process_age_at_train_s"]
+    assert all(metas[m]["start_overhead_s"] < 5.0 for m in metas if m not in first)
     for r in wall:  # a reached score's seconds lie inside its piece's evaluation stamps
         meta = metas[r["method"]]
-        lo = meta["process_age_at_train_s"] + meta["eval_wall_s"][0][1]
-        hi = meta["process_age_at_train_s"] + meta["eval_wall_s"][-1][1]
+        lo = meta["start_overhead_s"] + meta["eval_wall_s"][0][1]
+        hi = meta["start_overhead_s"] + meta["eval_wall_s"][-1][1]
         if float(r["reached"]) > 0:
             assert lo - 1e-6 <= float(r["seconds_min"]) <= hi + 1e-6
     assert "Wall-clock to each score" in (out / "compare.md").read_text()
@@ -627,6 +635,39 @@ def test_wallclock_rows_on_hand_made_curves():
     # two of three never reaching: the median seed never does
     assert compare.wallclock_rows(steps, norm[1:2].repeat(2, 0).tolist() + [norm[0].tolist()],
                                   eval_wall, (0.9,))[0]["seconds_median"] == math.inf
+
+
+def test_run_piece_records_eval_wall_stamps_and_start_overhead(tmp_path, monkeypatch):
+    """A piece's JSON keeps one wall stamp per evaluation row; the first piece a process
+    trains counts the process's age as its start-up, a later one only its own start (not the
+    earlier piece's training, here a 0.3 s sleep)."""
+    import argparse
+    import time as _time
+
+    from experiments import compare
+
+    def fake_train(cfg):
+        _time.sleep(0.3)
+        hist = [{"env_steps": 8, "eval/return/seed0": -5.0, "eval/return": -5.0,
+                 "train/wall_seconds": 0.1},
+                {"env_steps": 16, "train/wall_seconds": 0.2},  # a chunk without evaluation
+                {"env_steps": 24, "eval/return/seed0": -4.0, "eval/return": -4.0,
+                 "train/wall_seconds": 0.3}]
+        return type("R", (), {"history": hist, "random_return": -9.0,
+                              "run_dir": tmp_path / "run"})()
+
+    monkeypatch.setattr(dexjax, "train", fake_train)
+    monkeypatch.setattr(compare, "_TRAINED_IN_PROCESS", [])
+    args = argparse.Namespace(seeds=1, env_steps=24, seed=0, checkpoint=False, force=False)
+    metas = []
+    for m in ("sac", "ddpg"):
+        path = compare.run_piece("reach", m, args, compare.TINY, tmp_path / "out")
+        metas.append(json.loads(path.with_suffix(".json").read_text()))
+    for meta in metas:
+        assert meta["eval_wall_s"] == [[8, 0.1], [24, 0.3]]
+    assert metas[0]["start_overhead_s"] == metas[0]["process_age_at_train_s"]
+    assert metas[1]["process_age_at_train_s"] >= metas[0]["process_age_at_train_s"] + 0.3
+    assert metas[1]["start_overhead_s"] < 0.25
 
 
 def test_process_age_of_a_fresh_process():
