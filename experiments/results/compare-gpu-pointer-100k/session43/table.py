@@ -48,6 +48,21 @@ def per_seed(data, keys, steps):
     return np.array([np.mean([data[k][s][sd] for s in steps]) for k in keys for sd in range(5)])
 
 
+def diff_ci(a, b, rng, reps=20000):
+    """b.mean() - a.mean() and its bootstrap 95% CI (b resampled before a in each rep, the
+    order sessions 46-47 used, so their printed numbers are unchanged)."""
+    boot = [rng.choice(b, b.size).mean() - rng.choice(a, a.size).mean() for _ in range(reps)]
+    lo, hi = np.percentile(boot, [2.5, 97.5])
+    return b.mean() - a.mean(), lo, hi
+
+
+def print_diff(name, window, a, b, rng):
+    """One line: the method `name` (returns `b`) against SAC (`a`) over `window`, diff_ci."""
+    d, lo, hi = diff_ci(a, b, rng)
+    print(f"{name} vs SAC {window}, {a.size} seeds each: SAC {a.mean():.1f}  {name} "
+          f"{b.mean():.1f}  difference {d:+.1f}  95% CI [{lo:+.1f}, {hi:+.1f}]")
+
+
 def main():
     data = {k: load(v) for k, v in RUNS.items()}
     steps = sorted(data["SAC s0"])

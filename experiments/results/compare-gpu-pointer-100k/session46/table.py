@@ -32,12 +32,7 @@ def main():
     for w in [(104000,), (88000, 96000, 104000)]:
         a = s43.per_seed(data, [f"SAC {r}" for r in ROOTS], w)
         b = s43.per_seed(data, [f"h512 m4 {r}" for r in ROOTS], w)
-        boot = [rng.choice(b, b.size).mean() - rng.choice(a, a.size).mean()
-                for _ in range(20000)]
-        lo, hi = np.percentile(boot, [2.5, 97.5])
-        print(f"h512 m4 vs SAC {w}, {a.size} seeds each: SAC {a.mean():.1f}  h512 m4 "
-              f"{b.mean():.1f}  difference {b.mean() - a.mean():+.1f}  "
-              f"95% CI [{lo:+.1f}, {hi:+.1f}]")
+        s43.print_diff("h512 m4", w, a, b, rng)
     print("per root seed, final (104k) mean of 5 seeds:")
     for r in ROOTS + ("s4",):
         finals = {k: np.mean(list(data[f"{k} {r}"][104000].values()))

@@ -29,12 +29,7 @@ def main():
         for w in [(104000,), (88000, 96000, 104000)]:
             a = s43.per_seed(data, [f"SAC s{r}" for r in ROOTS], w)
             b = s43.per_seed(data, [f"{name} s{r}" for r in ROOTS], w)
-            boot = [rng.choice(b, b.size).mean() - rng.choice(a, a.size).mean()
-                    for _ in range(20000)]
-            lo, hi = np.percentile(boot, [2.5, 97.5])
-            print(f"{name} vs SAC {w}, {a.size} seeds each: SAC {a.mean():.1f}  {name} "
-                  f"{b.mean():.1f}  difference {b.mean() - a.mean():+.1f}  "
-                  f"95% CI [{lo:+.1f}, {hi:+.1f}]")
+            s43.print_diff(name, w, a, b, rng)
     print("per root seed, final (104k) mean of 5 seeds:")
     for r in ROOTS:
         print(f"  s{r}  " + "  ".join(
