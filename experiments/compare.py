@@ -424,8 +424,8 @@ def aggregate(task: str, methods, args, budget: Budget, out: Path, tag: str = ""
     curves, table, final, wallclock = {}, [], [], []
     for m, p in pieces.items():
         steps, ret, rnd = load_piece(p)
-        meta = json.loads(p.with_suffix(".json").read_text()) if p.with_suffix(
-            ".json").exists() else {}
+        meta_path = p.with_suffix(".json")
+        meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
         if abs(rnd - orc["random_return"]) > 1e-3 * max(1.0, abs(rnd)):
             print(f"[compare] warning: {task}/{m} random return {rnd:.3f} != oracle file's "
                   f"{orc['random_return']:.3f} (different eval episodes?)")
@@ -545,6 +545,12 @@ def _plot(curves: dict, labels: dict, path: Path, title: str) -> None:
     plt.close(fig)
 
 
+def _threshold_cells(by_threshold: dict, point: str, lo: str, hi: str) -> str:
+    """One table row's cells: ``point [lo, hi] (reached %)`` at each of ``THRESHOLDS``."""
+    return " | ".join(_fmt(by_threshold[t][point], by_threshold[t][lo], by_threshold[t][hi])
+                      + f" ({by_threshold[t]['reached']:.0%})" for t in THRESHOLDS)
+
+
 def write_markdown(results: dict, args, budget: Budget, out: Path) -> None:
     import jax
 
@@ -571,9 +577,7 @@ def write_markdown(results: dict, args, budget: Budget, out: Path) -> None:
         for r in res["table"]:
             rows.setdefault(r["method"], {})[r["threshold"]] = r
         for m, rr in rows.items():
-            md.append(f"| {m} | " + " | ".join(
-                _fmt(rr[t]["steps_iqm"], rr[t]["steps_lo"], rr[t]["steps_hi"])
-                + f" ({rr[t]['reached']:.0%})" for t in THRESHOLDS) + " |")
+            md.append(f"| {m} | {_threshold_cells(rr, 'steps_iqm', 'steps_lo', 'steps_hi')} |")
         md += ["", "| method | final return IQM [95% CI] | final normalised |", "|---|---|---|"]
         for r in res["final"]:
             ret = _fmt(r["return_iqm"], r["return_lo"], r["return_hi"], 2)
@@ -590,9 +594,8 @@ def write_markdown(results: dict, args, budget: Budget, out: Path) -> None:
             for r in res["wallclock"]:
                 bym.setdefault((r["method"], r["device"]), {})[r["threshold"]] = r
             for (m, dev), rr in bym.items():
-                md.append(f"| {m} | {dev} | " + " | ".join(
-                    _fmt(rr[t]["seconds_median"], rr[t]["seconds_min"], rr[t]["seconds_max"])
-                    + f" ({rr[t]['reached']:.0%})" for t in THRESHOLDS) + " |")
+                cells = _threshold_cells(rr, "seconds_median", "seconds_min", "seconds_max")
+                md.append(f"| {m} | {dev} | {cells} |")
         md.append("")
     (out / "compare.md").write_text("\n".join(md) + "\n")
     print("\n".join(md))

@@ -671,14 +671,19 @@ def test_run_piece_records_eval_wall_stamps_and_start_overhead(tmp_path, monkeyp
 
 
 def test_process_age_of_a_fresh_process():
-    """A process that sleeps 1 s before asking is 1 s old (plus its start-up), not older."""
+    """A child that sleeps 1 s before asking is at least 1 s old and no older than the
+    parent's own clock around the child's whole life (0.02 s for /proc's 10 ms ticks)."""
     import subprocess
+    import time as _time
 
     code = ("import time; time.sleep(1.0); from experiments.compare import process_age_s; "
             "print(process_age_s())")
-    age = float(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                               check=True, cwd=Path(__file__).parent.parent).stdout)
-    assert 1.0 <= age < 30.0
+    t0 = _time.perf_counter()
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, cwd=Path(__file__).parent.parent).stdout
+    lifetime = _time.perf_counter() - t0
+    age = float(out)  # "None" (no /proc) fails here
+    assert 1.0 <= age <= lifetime + 0.02
 
 
 def test_write_diagnostics_keeps_only_rows_with_hvat_diag(tmp_path):
