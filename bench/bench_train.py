@@ -10,7 +10,9 @@ The split comes from configs that switch pieces off, all measured in the same pr
 SAC time = plain - act; model time = hvat-model - plain; planning = hvat - hvat-model.
 The peer of ``hvat`` is ``plain`` (target on one H100/H200: hvat >= 0.5x plain).
 Each variant's compile time is printed on its own (AOT ``lower().compile()``);
-``BENCH_TRAIN_PREFILL`` (default 2) sets the chunks run before timing.
+``BENCH_TRAIN_PREFILL`` (default 2) sets the chunks run before timing; ``BENCH_TRAIN_CHUNK``
+sets the chunk's length in steps (default 100 on a GPU, 50 on the CPU): make it a multiple of
+``train.plan_every`` so every timed chunk holds the same number of planning rounds.
 """
 
 from __future__ import annotations
@@ -69,6 +71,7 @@ def run(quick: bool) -> list[dict]:
         sizes, chunk = [8], 20
     else:
         sizes, chunk = ([2048], 100) if on_gpu else ([16], 50)
+        chunk = int(os.environ.get("BENCH_TRAIN_CHUNK", chunk))
     rows = []
     # GPU: reach only (8 compiled variants for both tasks do not fit one 10-minute device call).
     tasks = ("reach",) if quick or on_gpu else ("reach", "pointer")
