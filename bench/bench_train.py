@@ -12,7 +12,8 @@ The peer of ``hvat`` is ``plain`` (target on one H100/H200: hvat >= 0.5x plain).
 Each variant's compile time is printed on its own (AOT ``lower().compile()``);
 ``BENCH_TRAIN_PREFILL`` (default 2) sets the chunks run before timing; ``BENCH_TRAIN_CHUNK``
 sets the chunk's length in steps (default 100 on a GPU, 50 on the CPU): make it a multiple of
-``train.plan_every`` so every timed chunk holds the same number of planning rounds.
+``train.plan_every`` so every timed chunk holds the same number of planning rounds (a chunk
+that is not is rejected when the ``hvat`` variant is timed).
 """
 
 from __future__ import annotations
@@ -71,7 +72,9 @@ def run(quick: bool) -> list[dict]:
         sizes, chunk = [8], 20
     else:
         sizes, chunk = ([2048], 100) if on_gpu else ([16], 50)
-        chunk = int(os.environ.get("BENCH_TRAIN_CHUNK", chunk))
+    chunk = int(os.environ.get("BENCH_TRAIN_CHUNK", chunk))
+    if chunk < 1:
+        raise ValueError(f"BENCH_TRAIN_CHUNK must be a positive number of steps, got {chunk}")
     rows = []
     # GPU: reach only (8 compiled variants for both tasks do not fit one 10-minute device call).
     tasks = ("reach",) if quick or on_gpu else ("reach", "pointer")
@@ -98,6 +101,12 @@ def run(quick: bool) -> list[dict]:
             keep = os.environ.get("BENCH_TRAIN_VARIANTS")
             if keep:
                 variants = {k: v for k, v in variants.items() if k in keep.split(",")}
+            if "hvat" in variants and chunk % common["train.plan_every"]:
+                # a round every P steps in chunks of C steps: timed chunks would hold
+                # floor(C/P) or ceil(C/P) rounds, and their median would pick one at random
+                raise ValueError(
+                    f"the chunk ({chunk} steps) is not a multiple of train.plan_every "
+                    f"({common['train.plan_every']}): set BENCH_TRAIN_CHUNK to one")
             res = {}
             for name, over in variants.items():
                 cfg = _cfg(n, chunk, **{**common, **over})

@@ -104,3 +104,33 @@ def test_sac_variants_ab_runs_both_layouts_and_restores_the_library(tmp_path):
     buf = bench_sac._filled_buffer(jax.random.PRNGKey(1), 512)
     _, st = sac_variants._variant("separate", None, 1, jax.random.PRNGKey(0), (buf, buf))
     assert set(st.critic_params["params"]) == {"q0", "q1"}
+
+
+def test_train_bench_rejects_a_chunk_that_splits_planning_rounds_unevenly(monkeypatch):
+    """``BENCH_TRAIN_CHUNK`` not a multiple of ``train.plan_every`` with the HVAT variant timed:
+    a clear error before anything is built (the timed chunks would hold different numbers of
+    planning rounds); a non-positive chunk too."""
+    from bench import bench_train
+
+    monkeypatch.setenv("BENCH_TRAIN_CHUNK", "15")  # quick mode plans every 10 steps
+    with pytest.raises(ValueError, match=r"chunk \(15 steps\) is not a multiple of "
+                                         r"train.plan_every \(10\)"):
+        bench_train.run(quick=True)
+    monkeypatch.setenv("BENCH_TRAIN_CHUNK", "0")
+    with pytest.raises(ValueError, match="BENCH_TRAIN_CHUNK must be a positive"):
+        bench_train.run(quick=True)
+
+
+def test_train_bench_times_the_chunk_length_it_is_given(monkeypatch):
+    """``BENCH_TRAIN_CHUNK=10`` with the plain variant only (quick sizes, 8 envs): one row of
+    ``8 envs x 10`` whose throughput is the chunk's 80 env steps over its median time."""
+    from bench import bench_train
+
+    monkeypatch.setenv("BENCH_TRAIN_CHUNK", "10")
+    monkeypatch.setenv("BENCH_TRAIN_VARIANTS", "plain")
+    monkeypatch.setenv("BENCH_TRAIN_PREFILL", "1")
+    rows = bench_train.run(quick=True)
+    assert len(rows) == 1
+    (r,) = rows
+    assert r["size"] == "8 envs x 10"
+    assert r["throughput"] == pytest.approx(80 / r["median_s"], rel=1e-6)
