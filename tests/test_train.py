@@ -5,6 +5,7 @@ compiled step of the default tiny config is shared through module-scoped fixture
 from __future__ import annotations
 
 import shutil
+import threading
 
 import jax
 import jax.numpy as jnp
@@ -460,7 +461,22 @@ def test_switch_smoke(tmp_path, hvat, chi, seeds):
                   "train.checkpoint_every": 0, "train.total_env_steps": 32,
                   "train.num_seeds": seeds, "train.video_every": 1 if seeds > 1 else 0,
                   "sac.confidence_weighting": hvat})
-    res = dexjax.train(cfg)
+    compiles = []  # (program, thread) of every XLA compile the call runs
+
+    def listener(event, duration, **kw):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiles.append((kw.get("fun_name"), threading.current_thread().name))
+
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        res = dexjax.train(cfg)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
+    # The chunk and the evaluation episode compile once each, ahead of time on the
+    # background threads (loop._precompile), and their later calls reuse those executables.
+    for program in ("jit(run_chunk)", "jit(episodes)"):
+        threads = [th for p, th in compiles if p == program]
+        assert len(threads) == 1 and threads[0].startswith("dexjax-compile"), (program, compiles)
     last = res.history[-1]
     assert np.isfinite(last["eval/return"])
     assert all(np.isfinite(v) for k, v in last.items() if k.startswith("agent/"))

@@ -51,6 +51,10 @@ def make_episode(env, length: int, action_fn: Callable, with_trajectory: bool = 
     return episode
 
 
+# The abstract value of ``episodes``' random-policy switch (what ``jnp.asarray(False)`` is).
+EVAL_SWITCH = jax.ShapeDtypeStruct((), jnp.bool_)
+
+
 def make_evaluator(env, agent, num_episodes: int, length: int, seed: int):
     """Returns jitted ``(evaluate, evaluate_random)`` on fixed goals.
 
@@ -92,6 +96,11 @@ def make_evaluator(env, agent, num_episodes: int, length: int, seed: int):
 
     def evaluate(agent_states):
         return episodes(agent_states, jnp.asarray(False))
+
+    # The one compiled evaluation program, for ahead-of-time compiles (the trainer compiles it
+    # on a background thread: ``episodes.lower(agent_states, EVAL_SWITCH).compile()``) and for
+    # tests that count its cache entries.
+    evaluate.episodes = episodes
 
     def evaluate_random(agent_states=None):
         if agent_states is None:

@@ -13,6 +13,7 @@ The budget ``train.total_env_steps`` is rounded up to whole chunks
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import json
 import math
@@ -177,6 +178,42 @@ def _build(cfg: Config) -> _Built:
     return built
 
 
+# Compile the evaluation episode and the train chunk on background threads (``_precompile``).
+PRECOMPILE = True
+
+
+def _precompile(built: _Built, key: jax.Array, length: int) -> list[concurrent.futures.Future]:
+    """Starts the ahead-of-time compiles of the evaluation episode and of the train chunk.
+
+    A cold ``train`` call compiled its three programs one after another: the initialiser, the
+    evaluation episode (first run by the random-policy reference before training) and the
+    chunk. XLA compiles release the GIL, so the two big ones compile here on two threads while
+    the caller traces, compiles and runs the initialiser. ``.lower(...).compile()`` fills the
+    same caches a call does (the later calls reuse the executables: the tests count the cache
+    entries), but a call that starts before its compile has finished would compile it a
+    second time: ``result()`` each future before the first call of its program.
+
+    Args:
+      built: the run's programs; key: the key ``init`` is called with (only its shape
+        matters); length: the chunk length in train steps.
+
+    Returns:
+      ``[evaluation, chunk]`` futures (their results are the compiled executables).
+    """
+    shapes = jax.eval_shape(built.init, key)
+    abstract = jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s),
+                            shapes, built.shardings)
+    pool = concurrent.futures.ThreadPoolExecutor(2, thread_name_prefix="dexjax-compile")
+    futures = [
+        pool.submit(lambda: built.evaluate.episodes.lower(abstract.seeds.agent,
+                                                          ev.EVAL_SWITCH).compile()),
+        pool.submit(lambda: step_lib.run_chunk.lower(abstract, built.train_step,
+                                                     length).compile()),
+    ]
+    pool.shutdown(wait=False)
+    return futures
+
+
 def run_chunk_placed(state: TrainState, train_step, length: int, shardings):
     """``step_lib.run_chunk``, its output state relabelled with ``shardings`` (no copy).
 
@@ -200,8 +237,12 @@ def train(cfg: Config, resume: str | None = None) -> TrainResult:
         valid checkpoint. ``cfg`` must equal the stored config except for
         ``train.total_env_steps`` (which may grow to extend the run).
 
-    Each history row has ``train/chunk_seconds`` (the chunk's training alone, its compile
-    included in the first) and ``train/wall_seconds``: seconds from this call's start to the
+    The chunk and the evaluation episode compile ahead of time on two background threads
+    while the initialiser runs (``_precompile``; ``PRECOMPILE = False`` compiles them at first
+    call, one after another, as before session 48). Each history row has
+    ``train/chunk_seconds`` (the chunk's training alone: since session 48 the first one no
+    longer holds the chunk's compile, only its first run) and ``train/wall_seconds``:
+    seconds from this call's start to the
     end of that row's chunk, its evaluation included (so the wall-clock to a score is the
     ``train/wall_seconds`` of the first row that reaches it; a resumed call counts from its
     own start).
@@ -241,6 +282,8 @@ def train(cfg: Config, resume: str | None = None) -> TrainResult:
     built = _build(cfg)
     eval_env, evaluate, evaluate_random = built.eval_env, built.evaluate, built.evaluate_random
     shardings, train_step = built.shardings, built.train_step
+    compiling = _precompile(built, jax.random.PRNGKey(t.seed), t.chunk_length) \
+        if PRECOMPILE else []
     state = sharding.init_sharded(built.init, jax.random.PRNGKey(t.seed), shardings)
     steps_per_chunk = t.chunk_length * t.num_envs
     num_chunks = -(-t.total_env_steps // steps_per_chunk)
@@ -254,7 +297,11 @@ def train(cfg: Config, resume: str | None = None) -> TrainResult:
         history = [h for h in read_jsonl(run_dir / "metrics.jsonl")
                    if h.get("chunk", 0) < start_chunk]
 
+    for future in compiling[:1]:
+        future.result()  # the evaluation episode, before its first call
     random_return = float(jnp.mean(evaluate_random(state.seeds.agent)["return"]))
+    for future in compiling[1:]:
+        future.result()  # the chunk, before its first call
     logger = RunLogger(run_dir, tensorboard=t.tensorboard,
                        progress_total=num_chunks * steps_per_chunk if t.progress else None,
                        resume_step=start_chunk * steps_per_chunk if resume else None
