@@ -12,6 +12,7 @@ optimised build (what users run) instead; tolerances hold for both.
 """
 
 import os
+import threading
 from pathlib import Path
 
 if not os.environ.get("DEXJAX_TEST_XLA_OPT"):  # before jax starts its backend
@@ -20,6 +21,7 @@ if not os.environ.get("DEXJAX_TEST_XLA_OPT"):  # before jax starts its backend
                                         "--xla_llvm_disable_expensive_passes=true"]).strip()
 
 import jax  # noqa: E402
+import pytest  # noqa: E402
 
 _cache = os.environ.get("JAX_COMPILATION_CACHE_DIR",
                         str(Path(__file__).resolve().parents[1] / ".jax_cache"))
@@ -43,3 +45,18 @@ _LONGEST_FIRST = ("test_train.py", "test_envs.py", "test_planner.py", "test_sac.
 def pytest_collection_modifyitems(session, config, items):
     rank = {name: i for i, name in enumerate(_LONGEST_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable within a file
+
+
+@pytest.fixture
+def compile_log():
+    """``[(program, thread name)]`` of every XLA compile while the test runs (a load from the
+    persistent cache counts too: jax records ``backend_compile_duration`` around both)."""
+    log = []
+
+    def listener(event, duration, **kw):
+        if event == "/jax/core/compile/backend_compile_duration":
+            log.append((kw.get("fun_name"), threading.current_thread().name))
+
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    yield log
+    jax.monitoring.unregister_event_duration_listener(listener)

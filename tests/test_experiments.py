@@ -28,15 +28,20 @@ import dexjax  # noqa: E402
 # Slow-marked in session 11 (268 s on the 2-core CPU: the default run had grown to ~28 min;
 # PPO's update and loss are covered by tests/test_ppo.py; this is the dispatch through train).
 @pytest.mark.slow
-def test_train_from_config_ppo_tiny(tmp_path):
+def test_train_from_config_ppo_tiny(tmp_path, compile_log):
     """``dexjax.train`` dispatches PPO configs: seeds vmapped, the off-policy history format,
-    the shared random reference, a run folder with config + metrics."""
+    the shared random reference, a run folder with config + metrics; the chunk and the
+    evaluation episode compile once each, on the background threads."""
     cfg = tiny(**{"train.agent": "ppo", "train.hvat": False, "train.num_seeds": 2,
                   "ppo.rollout_length": 8, "ppo.hidden_sizes": (16, 16),
                   "ppo.num_minibatches": 2, "ppo.num_epochs": 1,
                   "train.run_dir": str(tmp_path)})
     res = dexjax.train(cfg)
     assert [h["env_steps"] for h in res.history] == [32, 64]
+    for program in ("jit(chunk)", "jit(episodes)"):
+        threads = [th for p, th in compile_log if p == program]
+        assert len(threads) == 1 and threads[0].startswith("dexjax-compile"), \
+            (program, compile_log)
     last = res.history[-1]
     for k in ("eval/return", "eval/return/seed0", "eval/return/seed1", "eval/random_return",
               "eval/distance_final", "train/episode_return", "train/wall_seconds"):

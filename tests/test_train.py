@@ -5,7 +5,6 @@ compiled step of the default tiny config is shared through module-scoped fixture
 from __future__ import annotations
 
 import shutil
-import threading
 
 import jax
 import jax.numpy as jnp
@@ -455,28 +454,19 @@ def test_fresh_run_never_mixes_with_an_old_one(tmp_path, monkeypatch):
 # 15-minute budget), and chi = 0 itself is covered by test_dynamics (chi 0 == regression).
 @pytest.mark.parametrize("hvat, chi, seeds", [
     (False, 0.4, 2), pytest.param(True, 0.0, 1, marks=pytest.mark.slow)])
-def test_switch_smoke(tmp_path, hvat, chi, seeds):
+def test_switch_smoke(tmp_path, hvat, chi, seeds, compile_log):
     # HVAT off (plain SAC, here with 2 seeds vmapped in one jit and a video) and GAN off.
     cfg = tiny(**{"train.hvat": hvat, "dynamics.chi": chi, "train.run_dir": str(tmp_path),
                   "train.checkpoint_every": 0, "train.total_env_steps": 32,
                   "train.num_seeds": seeds, "train.video_every": 1 if seeds > 1 else 0,
                   "sac.confidence_weighting": hvat})
-    compiles = []  # (program, thread) of every XLA compile the call runs
-
-    def listener(event, duration, **kw):
-        if event == "/jax/core/compile/backend_compile_duration":
-            compiles.append((kw.get("fun_name"), threading.current_thread().name))
-
-    jax.monitoring.register_event_duration_secs_listener(listener)
-    try:
-        res = dexjax.train(cfg)
-    finally:
-        jax.monitoring.unregister_event_duration_listener(listener)
+    res = dexjax.train(cfg)
     # The chunk and the evaluation episode compile once each, ahead of time on the
     # background threads (loop._precompile), and their later calls reuse those executables.
     for program in ("jit(run_chunk)", "jit(episodes)"):
-        threads = [th for p, th in compiles if p == program]
-        assert len(threads) == 1 and threads[0].startswith("dexjax-compile"), (program, compiles)
+        threads = [th for p, th in compile_log if p == program]
+        assert len(threads) == 1 and threads[0].startswith("dexjax-compile"), \
+            (program, compile_log)
     last = res.history[-1]
     assert np.isfinite(last["eval/return"])
     assert all(np.isfinite(v) for k, v in last.items() if k.startswith("agent/"))

@@ -19,7 +19,7 @@ import json
 import math
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -178,40 +178,40 @@ def _build(cfg: Config) -> _Built:
     return built
 
 
-# Compile the evaluation episode and the train chunk on background threads (``_precompile``).
+# Compile the evaluation episode and the chunk on background threads while the initialiser
+# runs (``compile_in_background``), in this loop and in ``onpolicy.py``'s; False: at first call.
 PRECOMPILE = True
 
 
-def _precompile(built: _Built, key: jax.Array, length: int) -> list[concurrent.futures.Future]:
-    """Starts the ahead-of-time compiles of the evaluation episode and of the train chunk.
+def compile_in_background(*lowerings: Callable[[], Any]) -> list[concurrent.futures.Future]:
+    """Runs each ``lowering()`` (a thunk returning a ``jax.stages.Lowered``) and compiles it,
+    each on its own background thread; returns one future a program.
 
-    A cold ``train`` call compiled its three programs one after another: the initialiser, the
+    A cold ``train`` call compiled its programs one after another: the initialiser, the
     evaluation episode (first run by the random-policy reference before training) and the
-    chunk. XLA compiles release the GIL, so the two big ones compile here on two threads while
-    the caller traces, compiles and runs the initialiser. ``.lower(...).compile()`` fills the
-    same caches a call does (the later calls reuse the executables: the tests count the cache
-    entries), but a call that starts before its compile has finished would compile it a
-    second time: ``result()`` each future before the first call of its program.
-
-    Args:
-      built: the run's programs; key: the key ``init`` is called with (only its shape
-        matters); length: the chunk length in train steps.
-
-    Returns:
-      ``[evaluation, chunk]`` futures (their results are the compiled executables).
+    chunk. XLA's compiles release the GIL, so the big two compile here while the caller
+    traces, compiles and runs the initialiser. ``.lower(...).compile()`` fills the caches a
+    call uses (the later calls reuse the executables; the tests count the compiles), but a
+    call that starts before its compile has finished compiles it a second time:
+    ``result()`` each future before the first call of its program.
     """
+    pool = concurrent.futures.ThreadPoolExecutor(len(lowerings),
+                                                 thread_name_prefix="dexjax-compile")
+    futures = [pool.submit(lambda f=f: f().compile()) for f in lowerings]
+    pool.shutdown(wait=False)
+    return futures
+
+
+def _precompile(built: _Built, key: jax.Array, length: int) -> list[concurrent.futures.Future]:
+    """``[evaluation episode, chunk]`` compiling in the background (``compile_in_background``)
+    for the state ``init(key)`` placed on ``built.shardings``; ``length``: train steps a
+    chunk."""
     shapes = jax.eval_shape(built.init, key)
     abstract = jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s),
                             shapes, built.shardings)
-    pool = concurrent.futures.ThreadPoolExecutor(2, thread_name_prefix="dexjax-compile")
-    futures = [
-        pool.submit(lambda: built.evaluate.episodes.lower(abstract.seeds.agent,
-                                                          ev.EVAL_SWITCH).compile()),
-        pool.submit(lambda: step_lib.run_chunk.lower(abstract, built.train_step,
-                                                     length).compile()),
-    ]
-    pool.shutdown(wait=False)
-    return futures
+    return compile_in_background(
+        lambda: built.evaluate.episodes.lower(abstract.seeds.agent, ev.EVAL_SWITCH),
+        lambda: step_lib.run_chunk.lower(abstract, built.train_step, length))
 
 
 def run_chunk_placed(state: TrainState, train_step, length: int, shardings):

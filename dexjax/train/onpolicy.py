@@ -165,6 +165,7 @@ def train_from_config(cfg) -> Any:
     from dexjax.envs.wrappers import AutoReset
     from dexjax.logging import RunLogger, plot_learning_curve
     from dexjax.train import evaluate as ev
+    from dexjax.train import loop
     from dexjax.train.loop import TrainResult, _make_run_dir
 
     cfg.validate()
@@ -180,9 +181,22 @@ def train_from_config(cfg) -> Any:
     steps_per_chunk = iters_per_chunk * steps_per_iter
     num_chunks = max(1, -(-t.total_env_steps // steps_per_chunk))
     keys = jax.random.split(jax.random.PRNGKey(t.seed), t.num_seeds)
-    carry = jax.jit(jax.vmap(lambda k: _init_seed(env, pc, t.num_envs, k)))(keys)
+    init = jax.jit(jax.vmap(lambda k: _init_seed(env, pc, t.num_envs, k)))
     chunk_fn = jax.jit(jax.vmap(make_chunk(env, pc, iters_per_chunk)))
+    # the evaluation episode and the chunk compile on background threads while init runs
+    # (as in dexjax.train.loop.train; loop.PRECOMPILE switches both loops)
+    compiling = []
+    if loop.PRECOMPILE:
+        abstract = jax.eval_shape(init, keys)
+        compiling = loop.compile_in_background(
+            lambda: evaluate.episodes.lower(abstract.agent, ev.EVAL_SWITCH),
+            lambda: chunk_fn.lower(abstract))
+    carry = init(keys)
+    for future in compiling[:1]:
+        future.result()  # the evaluation episode, before its first call
     random_return = float(jnp.mean(evaluate_random(carry.agent)["return"]))
+    for future in compiling[1:]:
+        future.result()  # the chunk, before its first call
     logger = RunLogger(run_dir, tensorboard=t.tensorboard,
                        progress_total=num_chunks * steps_per_chunk if t.progress else None)
     history: list[dict] = []
