@@ -242,10 +242,9 @@ def train(cfg: Config, resume: str | None = None) -> TrainResult:
     call, one after another, as before session 48). Each history row has
     ``train/chunk_seconds`` (the chunk's training alone: since session 48 the first one no
     longer holds the chunk's compile, only its first run) and ``train/wall_seconds``:
-    seconds from this call's start to the
-    end of that row's chunk, its evaluation included (so the wall-clock to a score is the
-    ``train/wall_seconds`` of the first row that reaches it; a resumed call counts from its
-    own start).
+    seconds from this call's start to the end of that row's chunk, its evaluation included
+    (so the wall-clock to a score is the ``train/wall_seconds`` of the first row that
+    reaches it; a resumed call counts from its own start).
     """
     wall_start = time.perf_counter()
     cfg.validate()
