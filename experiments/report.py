@@ -224,9 +224,15 @@ def overview(compares: list[Path]) -> list[str]:
     return md
 
 
-def build_many(compares: list[Path], fig14: Path, out: Path) -> str:
+def build_many(compares: list[Path], fig14: Path, out: Path,
+               headline: Path | None = None) -> str:
     """One ``RESULTS.md`` for several studies (each a ``compare.py --out`` folder), in order;
-    Figs. 13-14 once, after the last."""
+    Figs. 13-14 once, after the last. ``headline``: a hand-written Markdown file (the
+    verdict in plain words, ``docs/RESULTS_HEADLINE.md``) placed after the title, before the
+    study list and the generated tables it summarises; it must exist when given."""
+    if headline is not None and not headline.exists():
+        raise FileNotFoundError(f"headline file {headline} does not exist")
+    head = headline.read_text().strip() + "\n\n" if headline is not None else ""
     if len(compares) == 1:
         return build(compares[0], fig14, out)
     parts = []
@@ -235,7 +241,7 @@ def build_many(compares: list[Path], fig14: Path, out: Path) -> str:
         body = text.split("\n", 1)[1]
         parts.append(f"# Study {i + 1} of {len(compares)}: `{c.name}`\n" + body)
     md = ("# dexjax results: the comparison of Section 3.3 (Fig. 12, Table 5, Figs. 13-14)\n\n"
-          + "".join(f"{i + 1}. `{_rel(c, out)}`\n" for i, c in enumerate(compares)) + "\n"
+          + head + "".join(f"{i + 1}. `{_rel(c, out)}`\n" for i, c in enumerate(compares)) + "\n"
           + "\n".join(overview(compares)) + "\n---\n\n"
           + "\n---\n\n".join(parts))
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -398,12 +404,16 @@ def main(argv=None) -> str:
                    help="a compare.py output folder, or a comma list of them (one section each)")
     p.add_argument("--fig14", default=str(ROOT / "experiments" / "results" / "fig14"))
     p.add_argument("--out", default=str(ROOT / "docs" / "RESULTS.md"))
+    p.add_argument("--headline", default=str(ROOT / "docs" / "RESULTS_HEADLINE.md"),
+                   help="hand-written verdict placed above the generated tables of a "
+                        "many-study report ('' for none)")
     a = p.parse_args(argv)
     compares = [Path(c) for c in a.compare.split(",") if c]
     missing = [str(c) for c in compares if not (c / "meta.json").exists()]
     if missing:
         p.error(f"not a study folder (no meta.json): {', '.join(missing)}")
-    text = build_many(compares, Path(a.fig14), Path(a.out))
+    text = build_many(compares, Path(a.fig14), Path(a.out),
+                      Path(a.headline) if a.headline else None)
     print(f"wrote {a.out} ({len(text.splitlines())} lines)")
     return text
 

@@ -555,9 +555,16 @@ def test_committed_results_md_regenerates_from_the_committed_studies(tmp_path):
     for n in names + ["fig14"]:  # same relative paths as from docs/
         (res / n).symlink_to(ROOT / "experiments" / "results" / n)
     text = report.build_many([res / n for n in names], res / "fig14",
-                             tmp_path / "docs" / "RESULTS.md")
+                             tmp_path / "docs" / "RESULTS.md",
+                             headline=ROOT / "docs" / "RESULTS_HEADLINE.md")
     assert "Device(s): ?" not in text
     assert text == committed
+    # the hand-written verdict sits between the title and the study list
+    head = (ROOT / "docs" / "RESULTS_HEADLINE.md").read_text().strip()
+    assert committed.index(head) < committed.index("1. `../experiments/results/")
+    with pytest.raises(FileNotFoundError, match="headline file .* does not exist"):
+        report.build_many([res / n for n in names[:2]], res / "fig14", tmp_path / "R.md",
+                          headline=tmp_path / "missing.md")
 
 
 def test_compare_train_only_skips_the_oracle_and_tables(tmp_path, monkeypatch):
