@@ -121,6 +121,9 @@ def test_train_bench_rejects_a_chunk_that_splits_planning_rounds_unevenly(monkey
         bench_train.run(quick=True)
 
 
+# Slow-marked: its own plain-SAC compile (33-53 s on the 2-core CPU) for a bench-only knob;
+# the rejection test above stays in the default run.
+@pytest.mark.slow
 def test_train_bench_times_the_chunk_length_it_is_given(monkeypatch):
     """``BENCH_TRAIN_CHUNK=10`` with the plain variant only (quick sizes, 8 envs): one row of
     ``8 envs x 10`` whose throughput is the chunk's 80 env steps over its median time."""
