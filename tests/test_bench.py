@@ -137,3 +137,18 @@ def test_train_bench_times_the_chunk_length_it_is_given(monkeypatch):
     (r,) = rows
     assert r["size"] == "8 envs x 10"
     assert r["throughput"] == pytest.approx(80 / r["median_s"], rel=1e-6)
+
+
+def test_serial_compiles_wrapper_runs_experiments_and_rejects_other_commands():
+    """``bench/python_serial_compiles.sh`` (the serial peer of the overlapped compiles' A/B)
+    runs ``python -m experiments`` (its ``--help`` here) and refuses anything else."""
+    import os
+    import subprocess
+
+    script = str(Path(__file__).resolve().parents[1] / "bench" / "python_serial_compiles.sh")
+    env = {**os.environ, "PYTHON": sys.executable}
+    ok = subprocess.run([script, "-m", "experiments", "compare", "--help"], env=env,
+                        capture_output=True, text=True, cwd=Path(script).parents[1])
+    assert ok.returncode == 0 and "--gpu-sized" in ok.stdout, ok.stderr[-500:]
+    bad = subprocess.run([script, "-m", "bench"], env=env, capture_output=True, text=True)
+    assert bad.returncode == 2 and "usage" in bad.stderr
