@@ -695,7 +695,9 @@ def test_process_age_of_a_fresh_process():
                          check=True, cwd=Path(__file__).parent.parent).stdout
     lifetime = _time.perf_counter() - t0
     age = float(out)  # "None" (no /proc) fails here
-    assert 1.0 <= age <= lifetime + 0.02
+    assert age >= 1.0, f"a child that slept 1 s reports an age of {age} s"
+    assert age <= lifetime + 0.02, f"age {age} s exceeds the child's whole life {lifetime} s " \
+                                   "(e.g. the machine's uptime, not the process's age)"
 
 
 def test_write_diagnostics_keeps_only_rows_with_hvat_diag(tmp_path):
