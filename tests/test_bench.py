@@ -139,6 +139,57 @@ def test_train_bench_times_the_chunk_length_it_is_given(monkeypatch):
     assert r["throughput"] == pytest.approx(80 / r["median_s"], rel=1e-6)
 
 
+_PROBE = """
+import sys, jax, jax.numpy as jnp
+import dexjax.train.loop as loop
+print("PRECOMPILE", loop.PRECOMPILE, sys.argv[1:])
+jax.jit(lambda x: jnp.sin(x) * 2 + 1)(jnp.ones(3)).block_until_ready()
+"""
+
+
+def test_compile_events_wrapper_logs_each_compile_and_the_persistent_cache(tmp_path):
+    """``python -m bench.compile_events`` runs the module with its arguments, ``--serial``
+    turns ``loop.PRECOMPILE`` off, every compile span is a JSON line (with the threshold at
+    0), and a second process with the same persistent cache logs a hit where the first
+    logged a miss; ``--summary`` reads the file back."""
+    import json
+    import os
+    import subprocess
+
+    root = Path(__file__).resolve().parents[1]
+    (tmp_path / "probe_mod.py").write_text(_PROBE)
+    env = {**os.environ, "PYTHONPATH": f"{tmp_path}:{root}", "COMPILE_EVENTS_MIN": "0",
+           "JAX_COMPILATION_CACHE_DIR": str(tmp_path / "cache"),
+           "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
+           "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0"}
+    logs = []
+    for i, flags in enumerate([["--serial"], []]):
+        env["COMPILE_EVENTS"] = str(tmp_path / f"ev{i}.jsonl")
+        r = subprocess.run([sys.executable, "-m", "bench.compile_events", *flags, "-m",
+                            "probe_mod", "a", "b"], env=env, capture_output=True, text=True,
+                           cwd=root)
+        assert r.returncode == 0, r.stderr[-800:]
+        assert f"PRECOMPILE {not flags} ['a', 'b']" in r.stdout, r.stdout[-300:]
+        logs.append([json.loads(line) for line in open(env["COMPILE_EVENTS"])])
+    mine = [[e for e in log if e["event"] == "backend_compile" and "<lambda>" in e["fun"]]
+            for log in logs]
+    assert len(mine[0]) == 1, logs[0]
+    assert mine[0][0]["thread"] == "MainThread", mine[0]
+    assert 0 < mine[0][0]["start_s"] < 120, mine[0]
+    misses = [sum(e["event"] == "cache_miss" for e in log) for log in logs]
+    hits = [sum(e["event"] == "cache_hit" for e in log) for log in logs]
+    assert misses[0] >= 1, f"first run: {misses[0]} misses (an empty cache)"
+    assert hits[0] == 0, f"first run: {hits[0]} hits from an empty cache"
+    assert hits[1] >= 1, f"second run: no hit from the first run's cache ({misses[1]} misses)"
+    text = subprocess.run([sys.executable, "-m", "bench.compile_events", "--summary",
+                           env["COMPILE_EVENTS"]], capture_output=True, text=True, cwd=root)
+    assert f"persistent cache: {hits[1]} hits" in text.stdout, text.stdout
+    bad = subprocess.run([sys.executable, "-m", "bench.compile_events", "probe_mod"],
+                         capture_output=True, text=True, cwd=root)
+    assert bad.returncode == 2, bad.returncode
+    assert "usage" in bad.stderr, bad.stderr
+
+
 def test_serial_compiles_wrapper_runs_experiments_and_rejects_other_commands():
     """``bench/python_serial_compiles.sh`` (the serial peer of the overlapped compiles' A/B)
     runs ``python -m experiments`` (its ``--help`` here) and refuses anything else."""
