@@ -5,10 +5,12 @@ compiled when, for how long, on which thread, and whether the persistent cache a
 Usage (``bench/python_compile_events.sh`` wraps it as a ``$PY`` for
 ``experiments/gpu_pieces.sh``)::
 
-    python -m bench.compile_events [--serial] -m MODULE [ARGS...]
+    python -m bench.compile_events [--serial | --precompile MODE] -m MODULE [ARGS...]
 
-``--serial`` sets ``dexjax.train.loop.PRECOMPILE = False`` first (the programs compile at
-first call, one after another: the peer of the overlapped compiles). Lines go to the file
+``--precompile MODE`` sets ``dexjax.train.loop.PRECOMPILE`` first: ``chunk`` (the default
+schedule), ``all`` (session 48's: the chunk and the evaluation episode on two background
+threads) or ``off`` (every program at its first call, one after another); ``--serial`` is
+``--precompile off``. Lines go to the file
 ``$COMPILE_EVENTS`` (appended; stderr when unset)::
 
     {"event": "backend_compile", "fun": "run_chunk", "start_s": 12.3, "seconds": 41.0,
@@ -34,7 +36,9 @@ import sys
 import threading
 import time
 
-USAGE = "usage: python -m bench.compile_events [--serial] -m MODULE [ARGS...]"
+USAGE = ("usage: python -m bench.compile_events [--serial | --precompile chunk|all|off] "
+         "-m MODULE [ARGS...]")
+_MODES = {"chunk": True, "all": "all", "off": False}
 _SPANS = {"/jax/core/compile/jaxpr_trace_duration": "trace",
           "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower",
           "/jax/core/compile/backend_compile_duration": "backend_compile"}
@@ -93,15 +97,19 @@ def summary(path: str, top: int = 12) -> str:
     return "\n".join(lines)
 
 
-def parse(argv: list[str]) -> tuple[bool, str, list[str]]:
-    """``(serial, module, module_args)`` from this wrapper's ``argv``; SystemExit(2) with the
-    usage on anything else."""
-    serial = bool(argv) and argv[0] == "--serial"
-    rest = argv[1:] if serial else argv
+def parse(argv: list[str]) -> tuple[bool | str | None, str, list[str]]:
+    """``(precompile, module, module_args)`` from this wrapper's ``argv`` (``precompile``: the
+    value for ``loop.PRECOMPILE``, None to leave it); SystemExit(2) with the usage on anything
+    else."""
+    mode, rest = None, argv
+    if rest[:1] == ["--serial"]:
+        mode, rest = False, rest[1:]
+    elif rest[:1] == ["--precompile"] and len(rest) > 1 and rest[1] in _MODES:
+        mode, rest = _MODES[rest[1]], rest[2:]
     if len(rest) < 2 or rest[0] != "-m" or not rest[1]:
         print(USAGE, file=sys.stderr)
         raise SystemExit(2)
-    return serial, rest[1], rest[2:]
+    return mode, rest[1], rest[2:]
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -109,7 +117,7 @@ def main(argv: list[str] | None = None) -> None:
     if argv[:1] == ["--summary"] and len(argv) == 2:
         print(summary(argv[1]))
         return
-    serial, module, args = parse(argv)
+    mode, module, args = parse(argv)
     path = os.environ.get("COMPILE_EVENTS")
     sink = open(path, "a", buffering=1) if path else sys.stderr  # noqa: SIM115 (process-long)
     lock = threading.Lock()
@@ -122,10 +130,10 @@ def main(argv: list[str] | None = None) -> None:
                     float(os.environ.get("COMPILE_EVENTS_MIN", "0.1")))
     atexit.register(lambda: [write({"event": f"short_{k}", "count": n, "seconds": round(t, 3)})
                              for k, (n, t) in sorted(short.items())])
-    if serial:
+    if mode is not None:
         import dexjax.train.loop as loop
 
-        loop.PRECOMPILE = False
+        loop.PRECOMPILE = mode
     sys.argv = [module] + args
     runpy.run_module(module, run_name="__main__", alter_sys=True)
 

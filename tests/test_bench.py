@@ -149,9 +149,9 @@ jax.jit(lambda x: jnp.sin(x) * 2 + 1)(jnp.ones(3)).block_until_ready()
 
 def test_compile_events_wrapper_logs_each_compile_and_the_persistent_cache(tmp_path):
     """``python -m bench.compile_events`` runs the module with its arguments, ``--serial``
-    turns ``loop.PRECOMPILE`` off, every compile span is a JSON line (with the threshold at
-    0), and a second process with the same persistent cache logs a hit where the first
-    logged a miss; ``--summary`` reads the file back."""
+    turns ``loop.PRECOMPILE`` off (``--precompile all`` sets it), every compile span is a
+    JSON line (with the threshold at 0), and a second process with the same persistent cache
+    logs a hit where the first logged a miss; ``--summary`` reads the file back."""
     import json
     import os
     import subprocess
@@ -163,13 +163,14 @@ def test_compile_events_wrapper_logs_each_compile_and_the_persistent_cache(tmp_p
            "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
            "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0"}
     logs = []
-    for i, flags in enumerate([["--serial"], []]):
+    for i, (flags, value) in enumerate([(["--serial"], "False"), ([], "True"),
+                                        (["--precompile", "all"], "all")]):
         env["COMPILE_EVENTS"] = str(tmp_path / f"ev{i}.jsonl")
         r = subprocess.run([sys.executable, "-m", "bench.compile_events", *flags, "-m",
                             "probe_mod", "a", "b"], env=env, capture_output=True, text=True,
                            cwd=root)
         assert r.returncode == 0, r.stderr[-800:]
-        assert f"PRECOMPILE {not flags} ['a', 'b']" in r.stdout, r.stdout[-300:]
+        assert f"PRECOMPILE {value} ['a', 'b']" in r.stdout, r.stdout[-300:]
         logs.append([json.loads(line) for line in open(env["COMPILE_EVENTS"])])
     mine = [[e for e in log if e["event"] == "backend_compile" and "<lambda>" in e["fun"]]
             for log in logs]
@@ -183,11 +184,12 @@ def test_compile_events_wrapper_logs_each_compile_and_the_persistent_cache(tmp_p
     assert hits[1] >= 1, f"second run: no hit from the first run's cache ({misses[1]} misses)"
     text = subprocess.run([sys.executable, "-m", "bench.compile_events", "--summary",
                            env["COMPILE_EVENTS"]], capture_output=True, text=True, cwd=root)
-    assert f"persistent cache: {hits[1]} hits" in text.stdout, text.stdout
-    bad = subprocess.run([sys.executable, "-m", "bench.compile_events", "probe_mod"],
-                         capture_output=True, text=True, cwd=root)
-    assert bad.returncode == 2, bad.returncode
-    assert "usage" in bad.stderr, bad.stderr
+    assert f"persistent cache: {hits[-1]} hits" in text.stdout, text.stdout
+    for bad_args in (["probe_mod"], ["--precompile", "sometimes", "-m", "probe_mod"]):
+        bad = subprocess.run([sys.executable, "-m", "bench.compile_events", *bad_args],
+                             capture_output=True, text=True, cwd=root)
+        assert bad.returncode == 2, (bad_args, bad.returncode)
+        assert "usage" in bad.stderr, bad.stderr
 
 
 def test_serial_compiles_wrapper_runs_experiments_and_rejects_other_commands():

@@ -38,10 +38,10 @@ def test_train_from_config_ppo_tiny(tmp_path, compile_log):
                   "train.run_dir": str(tmp_path)})
     res = dexjax.train(cfg)
     assert [h["env_steps"] for h in res.history] == [32, 64]
-    for program in ("jit(chunk)", "jit(episodes)"):
-        threads = [th for p, th in compile_log if p == program]
-        assert len(threads) == 1 and threads[0].startswith("dexjax-compile"), \
-            (program, compile_log)
+    chunk_threads = [th for p, th in compile_log if p == "jit(chunk)"]
+    assert len(chunk_threads) == 1, compile_log
+    assert chunk_threads[0].startswith("dexjax-compile"), compile_log
+    assert [p for p, _ in compile_log].count("jit(episodes)") == 1, compile_log
     last = res.history[-1]
     for k in ("eval/return", "eval/return/seed0", "eval/return/seed1", "eval/random_return",
               "eval/distance_final", "train/episode_return", "train/wall_seconds"):

@@ -461,12 +461,13 @@ def test_switch_smoke(tmp_path, hvat, chi, seeds, compile_log):
                   "train.num_seeds": seeds, "train.video_every": 1 if seeds > 1 else 0,
                   "sac.confidence_weighting": hvat})
     res = dexjax.train(cfg)
-    # The chunk and the evaluation episode compile once each, ahead of time on the
-    # background threads (loop._precompile), and their later calls reuse those executables.
-    for program in ("jit(run_chunk)", "jit(episodes)"):
-        threads = [th for p, th in compile_log if p == program]
-        assert len(threads) == 1 and threads[0].startswith("dexjax-compile"), \
-            (program, compile_log)
+    # The chunk compiles once, ahead of time on the background thread
+    # (loop.schedule_compiles), and its later calls reuse that executable; the evaluation
+    # episode compiles once, at its first call.
+    chunk_threads = [th for p, th in compile_log if p == "jit(run_chunk)"]
+    assert len(chunk_threads) == 1, compile_log
+    assert chunk_threads[0].startswith("dexjax-compile"), compile_log
+    assert [p for p, _ in compile_log].count("jit(episodes)") == 1, compile_log
     last = res.history[-1]
     assert np.isfinite(last["eval/return"])
     assert all(np.isfinite(v) for k, v in last.items() if k.startswith("agent/"))
@@ -494,6 +495,76 @@ def test_switch_smoke(tmp_path, hvat, chi, seeds, compile_log):
         if not videos:
             pytest.skip("no headless GL backend on this machine: video not written")
         assert videos[0].stat().st_size > 0
+
+
+@pytest.mark.parametrize("mode,background,chunk_thread", [
+    (True, {"chunk"}, "MainThread"), ("chunk", {"chunk"}, "MainThread"),
+    ("all", {"chunk", "episodes"}, "dexjax-compile"), (False, set(), None)])
+def test_schedule_compiles_modes(monkeypatch, mode, background, chunk_thread):
+    """``loop.PRECOMPILE``'s schedules: by default the chunk is lowered on the caller's
+    thread (its trace first and alone) and compiled in the background; ``"all"`` lowers and
+    compiles both programs on background threads; False starts nothing; anything else is
+    rejected before anything is lowered."""
+    import threading
+
+    lowered_on = {}
+
+    def lowering(name, fn):
+        def thunk():
+            lowered_on[name] = threading.current_thread().name
+            return fn.lower(jnp.ones(3))
+        return thunk
+
+    chunk, episodes = jax.jit(lambda x: x + 1), jax.jit(lambda x: x * 2)
+    monkeypatch.setattr(train_loop, "PRECOMPILE", mode)
+    got = train_loop.schedule_compiles(lowering("chunk", chunk), lowering("episodes", episodes))
+    assert set(got) == background, got
+    outs = {k: f.result()(jnp.ones(3)) for k, f in got.items()}
+    if "chunk" in outs:
+        np.testing.assert_allclose(outs["chunk"], 2.0)
+        assert lowered_on["chunk"].startswith(chunk_thread), lowered_on
+    if "episodes" in outs:
+        np.testing.assert_allclose(outs["episodes"], 2.0)
+    assert set(lowered_on) == background, lowered_on
+    monkeypatch.setattr(train_loop, "PRECOMPILE", "sometimes")
+    with pytest.raises(ValueError, match="PRECOMPILE"):
+        train_loop.schedule_compiles(lowering("x", chunk), lowering("y", episodes))
+    assert "x" not in lowered_on and "y" not in lowered_on, lowered_on
+
+
+def test_batched_episodes_equal_the_per_episode_scan(built):
+    """``make_batched_episodes`` (the time loop outside the vmaps) gives the episodes of
+    ``make_episode`` vmapped over episodes and seeds (the scan inside, the form it replaced):
+    a policy that depends on its seed's parameters, the step key and the observation, so a
+    wrong axis, key or episode-0 record shows up."""
+    from dexjax.train import evaluate as ev
+
+    cfg, b, _, _ = built
+    env, length = b.eval_env, 6
+    keys = ev.eval_keys(3, 3)
+    act_keys = jax.random.split(jax.random.PRNGKey(7), 3)
+    gains = jnp.array([0.3, -0.7])                                  # S = 2 "policies"
+
+    def act(policy, obs, k):
+        g, flip = policy
+        a = jnp.tanh(g * obs[:env.action_size] + 0.1 * jax.random.normal(k, (env.action_size,)))
+        return jnp.where(flip, -a, a)
+
+    record = lambda st: st.data.qpos  # noqa: E731
+    one = ev.make_episode(env, length, act, record=record)
+    ref_m, ref_q = jax.jit(jax.vmap(jax.vmap(one, in_axes=(None, 0, 0)),
+                                    in_axes=((0, None), None, None)))(
+        (gains, jnp.asarray(True)), keys, act_keys)                # [S, E], [S, E, T, nq]
+    run = ev.make_batched_episodes(env, length, act, record=record)
+    got_m, got_q = jax.jit(lambda g: run((g, jnp.asarray(True)), (0, None), 2, keys,
+                                         act_keys))(gains)
+    for name in ("return", "distance_mean", "distance_final"):
+        assert got_m[name].shape == (2, 3), (name, got_m[name].shape)
+        np.testing.assert_allclose(got_m[name], ref_m[name], rtol=1e-5, atol=1e-6,
+                                   err_msg=name)
+    assert got_q.shape == (2, length, ref_q.shape[-1]), got_q.shape
+    np.testing.assert_allclose(got_q, ref_q[:, 0], rtol=1e-5, atol=1e-6)
+    assert not np.allclose(got_m["return"][0], got_m["return"][1]), "seeds must differ"
 
 
 def test_random_reference_reuses_the_policy_evaluation(built):

@@ -51,6 +51,55 @@ def make_episode(env, length: int, action_fn: Callable, with_trajectory: bool = 
     return episode
 
 
+def make_batched_episodes(env, length: int, action_fn: Callable,
+                          record: Callable | None = None):
+    """``make_episode``'s episodes for ``S`` policies x ``E`` start states, the time loop
+    outermost: ``run(policies, policy_axes, num_policies, reset_keys[E], act_keys[E])``.
+
+    The maths is ``make_episode``'s for one (policy, episode) pair, vmapped at the call site
+    inside the scan's body: the action over ``[S, E]`` (``policy_axes``: the policy pytree's
+    ``in_axes`` over ``S``; every policy sees the same ``E`` episodes), the env step once over
+    the flat ``S E`` states. ``scan(vmap(step))`` rather than ``vmap(vmap(scan(step)))``: the
+    same program, but a scan under vmap is traced unbatched and then batched once per vmap
+    level, twice a level when its carry's batched-ness grows (jax's fixpoint), and each pass
+    re-interprets the whole MJX step (whose own sub-step loop is batched once a vmap level
+    too): the evaluation episode's trace took 21.4 s on the 2-core CPU, 13.8 s of it in that
+    batching (session 49), all of it Python under the GIL that the cold start's other traces
+    wait on.
+
+    Returns ``(metrics, traj)``: ``metrics`` ``{"return", "distance_mean",
+    "distance_final"}`` each ``[S, E]``; ``traj`` ``record(state)`` of episode 0 of each
+    policy at every step, ``[S, T, ...]`` (None without ``record``).
+    """
+    def act_one(policy, st, k):
+        return action_fn(policy, st.obs, k)
+
+    def run(policies, policy_axes, num_policies: int, reset_keys, act_keys):
+        num_eps = reset_keys.shape[0]
+        act = jax.vmap(jax.vmap(act_one, in_axes=(None, 0, 0)), in_axes=(policy_axes, 0, None))
+        start = jax.vmap(env.reset)(reset_keys)                        # [E]
+        start = jax.tree.map(lambda x: jnp.tile(x, (num_policies,) + (1,) * (x.ndim - 1)),
+                             start)                                    # [S E], row s E + e
+        step_keys = jnp.swapaxes(jax.vmap(lambda k: jax.random.split(k, length))(act_keys),
+                                 0, 1)                                 # [T, E, 2]
+        split = lambda x: x.reshape((num_policies, num_eps) + x.shape[1:])  # noqa: E731
+        flat = lambda x: x.reshape((num_policies * num_eps,) + x.shape[2:])  # noqa: E731
+
+        def body(st, k):
+            a = act(policies, jax.tree.map(split, st), k)              # [S, E, a]
+            nxt = jax.vmap(env.step)(st, flat(a))                      # [S E]
+            rec = None if record is None else record(jax.tree.map(lambda x: x[::num_eps], nxt))
+            return nxt, ((split(nxt.reward), split(nxt.metrics["distance"])), rec)
+
+        _, ((rewards, dist), traj) = jax.lax.scan(body, start, step_keys)  # [T, S, E]
+        metrics = {"return": rewards.sum(0), "distance_mean": dist.mean(0),
+                   "distance_final": dist[-1]}
+        traj = None if record is None else jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), traj)
+        return metrics, traj
+
+    return run
+
+
 # The abstract value of ``episodes``' random-policy switch (what ``jnp.asarray(False)`` is).
 EVAL_SWITCH = jax.ShapeDtypeStruct((), jnp.bool_)
 
@@ -67,7 +116,8 @@ def make_evaluator(env, agent, num_episodes: int, length: int, seed: int):
     dropped; every seed sees the same episodes, seed 0's are returned), so a run compiles the
     evaluation episode once, not twice (on CPU a compile costs far more than the S-fold run).
     Without agent states (``agent`` may then be None, e.g. the oracle) it compiles a
-    random-only program; both give the same returns up to float rounding.
+    random-only program; both give the same returns up to float rounding. Both run
+    ``make_batched_episodes`` (the time loop outermost).
     """
     keys = eval_keys(seed, num_episodes)
     act_keys = jax.random.split(jax.random.fold_in(keys[0], 1), num_episodes)
@@ -79,20 +129,19 @@ def make_evaluator(env, agent, num_episodes: int, length: int, seed: int):
         st, random = policy
         return jnp.where(random, uniform(k), agent.act(st, obs, k, True))
 
-    policy_ep = make_episode(env, length, policy_or_uniform, record=lambda st: st.data.qpos)
-    random_ep = make_episode(env, length, lambda _, obs, k: uniform(k))
+    policy_eps = make_batched_episodes(env, length, policy_or_uniform,
+                                       record=lambda st: st.data.qpos)
+    random_eps = make_batched_episodes(env, length, lambda _, obs, k: uniform(k))
 
     @jax.jit
     def episodes(agent_states, random):
-        def per_seed(st):
-            metrics, qpos = jax.vmap(policy_ep, in_axes=(None, 0, 0))((st, random), keys,
-                                                                       act_keys)
-            return metrics, qpos[0]
-        return jax.vmap(per_seed)(agent_states)
+        num = jax.tree.leaves(agent_states)[0].shape[0]
+        return policy_eps((agent_states, random), (0, None), num, keys, act_keys)
 
     @jax.jit
     def random_only():
-        return jax.vmap(random_ep, in_axes=(None, 0, 0))(None, keys, act_keys)
+        metrics, _ = random_eps(None, None, 1, keys, act_keys)
+        return jax.tree.map(lambda x: x[0], metrics)
 
     def evaluate(agent_states):
         return episodes(agent_states, jnp.asarray(False))

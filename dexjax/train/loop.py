@@ -178,19 +178,22 @@ def _build(cfg: Config) -> _Built:
     return built
 
 
-# Compile the evaluation episode and the chunk on background threads while the initialiser
-# runs (``compile_in_background``), in this loop and in ``onpolicy.py``'s; False: at first call.
-PRECOMPILE = True
+# How a cold start schedules its compiles (``schedule_compiles``), in this loop and in
+# ``onpolicy.py``'s: True (or "chunk"): the chunk traces first, alone, and compiles on a
+# background thread while the initialiser and the evaluation episode build and run (session
+# 49); "all": the chunk and the evaluation episode trace and compile on two background threads
+# side by side with the initialiser (session 48's schedule, kept as a peer for the A/B);
+# False: every program compiles at its first call, one after another.
+PRECOMPILE: bool | str = True
 
 
 def compile_in_background(*lowerings: Callable[[], Any]) -> list[concurrent.futures.Future]:
     """Runs each ``lowering()`` (a thunk returning a ``jax.stages.Lowered``) and compiles it,
     each on its own background thread; returns one future a program.
 
-    A cold ``train`` call compiled its programs one after another: the initialiser, the
-    evaluation episode (first run by the random-policy reference before training) and the
-    chunk. XLA's compiles release the GIL, so the big two compile here while the caller
-    traces, compiles and runs the initialiser. ``.lower(...).compile()`` fills the caches a
+    XLA's compiles release the GIL, so a program compiles here while the caller traces,
+    compiles and runs others (``_precompile``: the chunk, while the initialiser and the
+    evaluation episode build and run). ``.lower(...).compile()`` fills the caches a
     call uses (the later calls reuse the executables; the tests count the compiles), but a
     call that starts before its compile has finished compiles it a second time:
     ``result()`` each future before the first call of its program.
@@ -202,16 +205,39 @@ def compile_in_background(*lowerings: Callable[[], Any]) -> list[concurrent.futu
     return futures
 
 
-def _precompile(built: _Built, key: jax.Array, length: int) -> list[concurrent.futures.Future]:
-    """``[evaluation episode, chunk]`` compiling in the background (``compile_in_background``)
-    for the state ``init(key)`` placed on ``built.shardings``; ``length``: train steps a
-    chunk."""
+def schedule_compiles(lower_chunk: Callable[[], Any],
+                      lower_episodes: Callable[[], Any]) -> dict[str, concurrent.futures.Future]:
+    """Starts the cold start's compiles as ``PRECOMPILE`` says; returns ``{program: future}``
+    for those compiling in the background (``"chunk"``, and ``"episodes"`` under ``"all"``):
+    ``result()`` each before the first call of its program.
+
+    The chunk's trace, lowering and compile are the cold start's longest path, and tracing is
+    Python under the GIL. Under ``"all"`` the chunk traced side by side with the initialiser
+    and the evaluation episode: on the 2-core CPU its trace took 26.6 s instead of ~8 s and
+    reached XLA 39 s into the process (session 49, ``bench/compile_events.py``). The default
+    traces and lowers it first, here, on the caller's thread, and compiles it in the
+    background while the caller builds and runs the others (the evaluation episode compiles
+    at its first call, the random-policy reference)."""
+    if not PRECOMPILE:
+        return {}
+    if PRECOMPILE == "all":
+        episodes, chunk = compile_in_background(lower_episodes, lower_chunk)
+        return {"episodes": episodes, "chunk": chunk}
+    if PRECOMPILE is True or PRECOMPILE == "chunk":
+        lowered = lower_chunk()
+        return {"chunk": compile_in_background(lambda: lowered)[0]}
+    raise ValueError(f"loop.PRECOMPILE must be True, 'chunk', 'all' or False, got {PRECOMPILE!r}")
+
+
+def _precompile(built: _Built, key: jax.Array, length: int) -> dict[str, concurrent.futures.Future]:
+    """``schedule_compiles`` for the chunk of ``length`` train steps and the evaluation
+    episode, on the state ``init(key)`` placed on ``built.shardings``."""
     shapes = jax.eval_shape(built.init, key)
     abstract = jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s),
                             shapes, built.shardings)
-    return compile_in_background(
-        lambda: built.evaluate.episodes.lower(abstract.seeds.agent, ev.EVAL_SWITCH),
-        lambda: step_lib.run_chunk.lower(abstract, built.train_step, length))
+    return schedule_compiles(
+        lambda: step_lib.run_chunk.lower(abstract, built.train_step, length),
+        lambda: built.evaluate.episodes.lower(abstract.seeds.agent, ev.EVAL_SWITCH))
 
 
 def run_chunk_placed(state: TrainState, train_step, length: int, shardings):
@@ -237,9 +263,9 @@ def train(cfg: Config, resume: str | None = None) -> TrainResult:
         valid checkpoint. ``cfg`` must equal the stored config except for
         ``train.total_env_steps`` (which may grow to extend the run).
 
-    The chunk and the evaluation episode compile ahead of time on two background threads
-    while the initialiser runs (``_precompile``; ``PRECOMPILE = False`` compiles them at first
-    call, one after another, as before session 48). Each history row has
+    The chunk is traced first and compiles ahead of time on a background thread while the
+    initialiser and the evaluation episode build and run (``schedule_compiles``; ``PRECOMPILE``
+    picks another schedule). Each history row has
     ``train/chunk_seconds`` (the chunk's training alone: since session 48 the first one no
     longer holds the chunk's compile, only its first run) and ``train/wall_seconds``:
     seconds from this call's start to the end of that row's chunk, its evaluation included
@@ -281,8 +307,7 @@ def train(cfg: Config, resume: str | None = None) -> TrainResult:
     built = _build(cfg)
     eval_env, evaluate, evaluate_random = built.eval_env, built.evaluate, built.evaluate_random
     shardings, train_step = built.shardings, built.train_step
-    compiling = _precompile(built, jax.random.PRNGKey(t.seed), t.chunk_length) \
-        if PRECOMPILE else []
+    compiling = _precompile(built, jax.random.PRNGKey(t.seed), t.chunk_length)
     state = sharding.init_sharded(built.init, jax.random.PRNGKey(t.seed), shardings)
     steps_per_chunk = t.chunk_length * t.num_envs
     num_chunks = -(-t.total_env_steps // steps_per_chunk)
@@ -296,11 +321,11 @@ def train(cfg: Config, resume: str | None = None) -> TrainResult:
         history = [h for h in read_jsonl(run_dir / "metrics.jsonl")
                    if h.get("chunk", 0) < start_chunk]
 
-    for future in compiling[:1]:
-        future.result()  # the evaluation episode, before its first call
+    if "episodes" in compiling:
+        compiling["episodes"].result()  # before its first call
     random_return = float(jnp.mean(evaluate_random(state.seeds.agent)["return"]))
-    for future in compiling[1:]:
-        future.result()  # the chunk, before its first call
+    if "chunk" in compiling:
+        compiling["chunk"].result()  # before its first call
     logger = RunLogger(run_dir, tensorboard=t.tensorboard,
                        progress_total=num_chunks * steps_per_chunk if t.progress else None,
                        resume_step=start_chunk * steps_per_chunk if resume else None

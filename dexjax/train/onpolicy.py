@@ -183,20 +183,17 @@ def train_from_config(cfg) -> Any:
     keys = jax.random.split(jax.random.PRNGKey(t.seed), t.num_seeds)
     init = jax.jit(jax.vmap(lambda k: _init_seed(env, pc, t.num_envs, k)))
     chunk_fn = jax.jit(jax.vmap(make_chunk(env, pc, iters_per_chunk)))
-    # the evaluation episode and the chunk compile on background threads while init runs
-    # (as in dexjax.train.loop.train; loop.PRECOMPILE switches both loops)
-    compiling = []
-    if loop.PRECOMPILE:
-        abstract = jax.eval_shape(init, keys)
-        compiling = loop.compile_in_background(
-            lambda: evaluate.episodes.lower(abstract.agent, ev.EVAL_SWITCH),
-            lambda: chunk_fn.lower(abstract))
+    # the cold start's compiles as in dexjax.train.loop (loop.PRECOMPILE picks the schedule)
+    abstract = jax.eval_shape(init, keys) if loop.PRECOMPILE else None
+    compiling = loop.schedule_compiles(
+        lambda: chunk_fn.lower(abstract),
+        lambda: evaluate.episodes.lower(abstract.agent, ev.EVAL_SWITCH))
     carry = init(keys)
-    for future in compiling[:1]:
-        future.result()  # the evaluation episode, before its first call
+    if "episodes" in compiling:
+        compiling["episodes"].result()  # before its first call
     random_return = float(jnp.mean(evaluate_random(carry.agent)["return"]))
-    for future in compiling[1:]:
-        future.result()  # the chunk, before its first call
+    if "chunk" in compiling:
+        compiling["chunk"].result()  # before its first call
     logger = RunLogger(run_dir, tensorboard=t.tensorboard,
                        progress_total=num_chunks * steps_per_chunk if t.progress else None)
     history: list[dict] = []
