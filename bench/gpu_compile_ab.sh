@@ -11,6 +11,10 @@
 #   at0     "chunk" with XLA_FLAGS=--xla_gpu_autotune_level=0 (no autotuning), emptied cache
 #   warm    "chunk" again on chunk's cache (a repeated command; a warm machine keeps /tmp)
 #   sac     plain SAC, the default schedule, emptied cache
+#   at1     "chunk" with XLA_FLAGS=--xla_gpu_autotune_level=1 (autotuning without the
+#           buffer initialisation and correctness checks), emptied cache
+#   notriton  "chunk" with XLA_FLAGS=--xla_gpu_enable_triton_gemm=false, emptied cache
+#   llvmpar "chunk" with XLA_FLAGS=--xla_gpu_enable_llvm_module_compilation_parallelism=true
 # Everything comes back as $OUT/ab.tgz (re-packed after every arm, so an arm cut by the call's
 # limit loses only itself). Read: tar xzf ab.tgz; each arm's pieces.tgz into a study folder and
 # `compare --aggregate-only` there; `python -m bench.compile_events --summary <arm>/events.jsonl`.
@@ -40,6 +44,11 @@ for a in $ARMS; do
     at0) arm at0 /tmp/jc_at0 reach:hvat_sac_m4:170 XLA_FLAGS=--xla_gpu_autotune_level=0 ;;
     warm) arm warm /tmp/jc_chunk reach:hvat_sac_m4:110 ;;
     sac) arm sac /tmp/jc_sac reach:sac:120 ;;
+    at1) arm at1 /tmp/jc_at1 reach:hvat_sac_m4:170 XLA_FLAGS=--xla_gpu_autotune_level=1 ;;
+    notriton) arm notriton /tmp/jc_notriton reach:hvat_sac_m4:170 \
+      XLA_FLAGS=--xla_gpu_enable_triton_gemm=false ;;
+    llvmpar) arm llvmpar /tmp/jc_llvmpar reach:hvat_sac_m4:170 \
+      XLA_FLAGS=--xla_gpu_enable_llvm_module_compilation_parallelism=true ;;
     *) echo "unknown arm $a" >&2; exit 2 ;;
   esac
 done
