@@ -30,8 +30,8 @@ import dexjax  # noqa: E402
 @pytest.mark.slow
 def test_train_from_config_ppo_tiny(tmp_path, compile_log):
     """``dexjax.train`` dispatches PPO configs: seeds vmapped, the off-policy history format,
-    the shared random reference, a run folder with config + metrics; the chunk and the
-    evaluation episode compile once each, on the background threads."""
+    the shared random reference, a run folder with config + metrics; the chunk compiles
+    once, on the background thread, and the evaluation episode once."""
     cfg = tiny(**{"train.agent": "ppo", "train.hvat": False, "train.num_seeds": 2,
                   "ppo.rollout_length": 8, "ppo.hidden_sizes": (16, 16),
                   "ppo.num_minibatches": 2, "ppo.num_epochs": 1,

@@ -146,9 +146,10 @@ def make_evaluator(env, agent, num_episodes: int, length: int, seed: int):
     def evaluate(agent_states):
         return episodes(agent_states, jnp.asarray(False))
 
-    # The one compiled evaluation program, for ahead-of-time compiles (the trainer compiles it
-    # on a background thread: ``episodes.lower(agent_states, EVAL_SWITCH).compile()``) and for
-    # tests that count its cache entries.
+    # The one compiled evaluation program, for ahead-of-time compiles (under
+    # ``loop.PRECOMPILE = "all"`` the trainer compiles it on a background thread:
+    # ``episodes.lower(agent_states, EVAL_SWITCH).compile()``) and for tests that count its
+    # cache entries.
     evaluate.episodes = episodes
 
     def evaluate_random(agent_states=None):
