@@ -4,8 +4,8 @@
 # root seed 0, 5 seeds, 16 000 env steps at --gpu-sized, each arm one `compare` piece through
 # experiments/gpu_pieces.sh with jax's compile events logged (bench/compile_events.py).
 # ARMS (space-separated, run in that order; default "chunk all serial at0") picks from:
-#   chunk   HVAT-SAC 4x, the default schedule (loop.PRECOMPILE = True: the chunk traced first,
-#           compiled in the background), an emptied compile cache
+#   chunk   HVAT-SAC 4x, the default schedule on a GPU (loop.PRECOMPILE "auto" = "chunk" there:
+#           the chunk traced first, compiled in the background), an emptied compile cache
 #   all     the same with PRECOMPILE = "all" (session 48's schedule), another emptied cache
 #   serial  the same with PRECOMPILE = False (every program at first call), emptied cache
 #   at0     "chunk" with XLA_FLAGS=--xla_gpu_autotune_level=0 (no autotuning), emptied cache

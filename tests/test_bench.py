@@ -149,7 +149,7 @@ jax.jit(lambda x: jnp.sin(x) * 2 + 1)(jnp.ones(3)).block_until_ready()
 
 def test_compile_events_wrapper_logs_each_compile_and_the_persistent_cache(tmp_path):
     """``python -m bench.compile_events`` runs the module with its arguments, ``--serial``
-    turns ``loop.PRECOMPILE`` off (``--precompile all`` sets it), every compile span is a
+    turns ``loop.PRECOMPILE`` off (``--precompile chunk`` sets it), every compile span is a
     JSON line (with the threshold at 0), and a second process with the same persistent cache
     logs a hit where the first logged a miss; ``--summary`` reads the file back."""
     import json
@@ -163,8 +163,8 @@ def test_compile_events_wrapper_logs_each_compile_and_the_persistent_cache(tmp_p
            "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
            "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0"}
     logs = []
-    for i, (flags, value) in enumerate([(["--serial"], "False"), ([], "True"),
-                                        (["--precompile", "all"], "all")]):
+    for i, (flags, value) in enumerate([(["--serial"], "False"), ([], "auto"),
+                                        (["--precompile", "chunk"], "chunk")]):
         env["COMPILE_EVENTS"] = str(tmp_path / f"ev{i}.jsonl")
         r = subprocess.run([sys.executable, "-m", "bench.compile_events", *flags, "-m",
                             "probe_mod", "a", "b"], env=env, capture_output=True, text=True,

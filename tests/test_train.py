@@ -497,14 +497,18 @@ def test_switch_smoke(tmp_path, hvat, chi, seeds, compile_log):
         assert videos[0].stat().st_size > 0
 
 
+_ALL = ({"chunk", "episodes"}, "dexjax-compile")
+
+
 @pytest.mark.parametrize("mode,background,chunk_thread", [
-    (True, {"chunk"}, "MainThread"), ("chunk", {"chunk"}, "MainThread"),
-    ("all", {"chunk", "episodes"}, "dexjax-compile"), (False, set(), None)])
+    ("chunk", {"chunk"}, "MainThread"), ("all", *_ALL), (False, set(), None),
+    ("auto", *_ALL), (True, *_ALL)])  # "auto" (True) is "all" on the CPU backend
 def test_schedule_compiles_modes(monkeypatch, mode, background, chunk_thread):
-    """``loop.PRECOMPILE``'s schedules: by default the chunk is lowered on the caller's
-    thread (its trace first and alone) and compiled in the background; ``"all"`` lowers and
-    compiles both programs on background threads; False starts nothing; anything else is
-    rejected before anything is lowered."""
+    """``loop.PRECOMPILE``'s schedules: ``"chunk"`` lowers the chunk on the caller's thread
+    (its trace first and alone) and compiles it in the background; ``"all"`` lowers and
+    compiles both programs on background threads, and is what ``"auto"`` / True pick on the
+    CPU; False starts nothing; anything else is rejected before anything is lowered."""
+    assert jax.default_backend() == "cpu"
     import threading
 
     lowered_on = {}
@@ -532,15 +536,36 @@ def test_schedule_compiles_modes(monkeypatch, mode, background, chunk_thread):
     assert "x" not in lowered_on and "y" not in lowered_on, lowered_on
 
 
-def test_batched_episodes_equal_the_per_episode_scan(built):
+def test_batched_episodes_equal_the_per_episode_scan():
     """``make_batched_episodes`` (the time loop outside the vmaps) gives the episodes of
     ``make_episode`` vmapped over episodes and seeds (the scan inside, the form it replaced):
     a policy that depends on its seed's parameters, the step key and the observation, so a
-    wrong axis, key or episode-0 record shows up."""
+    wrong axis, key or episode-0 record shows up. A 2-D point env with the raw env's
+    interface (``obs``, ``reward``, ``metrics["distance"]``) keeps it to seconds; the
+    evaluator's own use on the hand env is the smoke and random-reference tests'."""
+    from flax import struct
+
     from dexjax.train import evaluate as ev
 
-    cfg, b, _, _ = built
-    env, length = b.eval_env, 6
+    @struct.dataclass
+    class St:
+        obs: jax.Array
+        reward: jax.Array
+        metrics: dict
+
+    class Env:
+        action_size = 2
+
+        def reset(self, key):
+            pos = jax.random.uniform(key, (2,), minval=-1.0, maxval=1.0)
+            return St(obs=pos, reward=jnp.zeros(()), metrics={"distance": jnp.linalg.norm(pos)})
+
+        def step(self, st, a):
+            pos = st.obs + 0.2 * a
+            d = jnp.linalg.norm(pos)
+            return St(obs=pos, reward=1.0 - d, metrics={"distance": d})
+
+    env, length = Env(), 6
     keys = ev.eval_keys(3, 3)
     act_keys = jax.random.split(jax.random.PRNGKey(7), 3)
     gains = jnp.array([0.3, -0.7])                                  # S = 2 "policies"
@@ -550,11 +575,11 @@ def test_batched_episodes_equal_the_per_episode_scan(built):
         a = jnp.tanh(g * obs[:env.action_size] + 0.1 * jax.random.normal(k, (env.action_size,)))
         return jnp.where(flip, -a, a)
 
-    record = lambda st: st.data.qpos  # noqa: E731
+    record = lambda st: st.obs  # noqa: E731
     one = ev.make_episode(env, length, act, record=record)
     ref_m, ref_q = jax.jit(jax.vmap(jax.vmap(one, in_axes=(None, 0, 0)),
                                     in_axes=((0, None), None, None)))(
-        (gains, jnp.asarray(True)), keys, act_keys)                # [S, E], [S, E, T, nq]
+        (gains, jnp.asarray(True)), keys, act_keys)                # [S, E], [S, E, T, 2]
     run = ev.make_batched_episodes(env, length, act, record=record)
     got_m, got_q = jax.jit(lambda g: run((g, jnp.asarray(True)), (0, None), 2, keys,
                                          act_keys))(gains)
@@ -562,7 +587,7 @@ def test_batched_episodes_equal_the_per_episode_scan(built):
         assert got_m[name].shape == (2, 3), (name, got_m[name].shape)
         np.testing.assert_allclose(got_m[name], ref_m[name], rtol=1e-5, atol=1e-6,
                                    err_msg=name)
-    assert got_q.shape == (2, length, ref_q.shape[-1]), got_q.shape
+    assert got_q.shape == (2, length, 2), got_q.shape
     np.testing.assert_allclose(got_q, ref_q[:, 0], rtol=1e-5, atol=1e-6)
     assert not np.allclose(got_m["return"][0], got_m["return"][1]), "seeds must differ"
 

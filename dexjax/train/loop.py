@@ -179,12 +179,13 @@ def _build(cfg: Config) -> _Built:
 
 
 # How a cold start schedules its compiles (``schedule_compiles``), in this loop and in
-# ``onpolicy.py``'s: True (or "chunk"): the chunk traces first, alone, and compiles on a
-# background thread while the initialiser and the evaluation episode build and run (session
-# 49); "all": the chunk and the evaluation episode trace and compile on two background threads
-# side by side with the initialiser (session 48's schedule, kept as a peer for the A/B);
-# False: every program compiles at its first call, one after another.
-PRECOMPILE: bool | str = True
+# ``onpolicy.py``'s: "chunk": the chunk traces first, alone, and compiles on a background
+# thread while the initialiser and the evaluation episode build and run; "all": the chunk and
+# the evaluation episode trace and compile on two background threads side by side with the
+# initialiser (session 48's schedule); "auto" (or True, the default): "all" on the CPU,
+# "chunk" on an accelerator, as measured in session 49; False: every program compiles at its
+# first call, one after another.
+PRECOMPILE: bool | str = "auto"
 
 
 def compile_in_background(*lowerings: Callable[[], Any]) -> list[concurrent.futures.Future]:
@@ -212,21 +213,28 @@ def schedule_compiles(lower_chunk: Callable[[], Any],
     ``result()`` each before the first call of its program.
 
     The chunk's trace, lowering and compile are the cold start's longest path, and tracing is
-    Python under the GIL. Under ``"all"`` the chunk traced side by side with the initialiser
-    and the evaluation episode: on the 2-core CPU its trace took 26.6 s instead of ~8 s and
-    reached XLA 39 s into the process (session 49, ``bench/compile_events.py``). The default
-    traces and lowers it first, here, on the caller's thread, and compiles it in the
-    background while the caller builds and runs the others (the evaluation episode compiles
-    at its first call, the random-policy reference)."""
-    if not PRECOMPILE:
+    Python under the GIL. Under ``"all"`` the chunk traces side by side with the initialiser
+    and the evaluation episode; under ``"chunk"`` it is traced and lowered first, here, on the
+    caller's thread, and compiles in the background while the caller builds and runs the
+    others (the evaluation episode compiles at its first call, the random-policy reference).
+    Measured (session 49, HVAT-SAC reach, ``bench/compile_events.py``): on an H100 the chunk's
+    trace took 8.7 s alone against 17.3 s side by side and the median seed reached 0.9 in
+    78.9 s against 97.3 s ("chunk" wins); on the 2-core CPU, where the compiles themselves
+    share two cores, ``make train``'s default config reached its first row in a median 80.5 s
+    against 77.5 s (3 pairs; "all" wins). ``"auto"`` picks by backend accordingly."""
+    mode = PRECOMPILE
+    if mode is True or mode == "auto":
+        mode = "all" if jax.default_backend() == "cpu" else "chunk"
+    if mode is False or mode is None:
         return {}
-    if PRECOMPILE == "all":
+    if mode == "all":
         episodes, chunk = compile_in_background(lower_episodes, lower_chunk)
         return {"episodes": episodes, "chunk": chunk}
-    if PRECOMPILE is True or PRECOMPILE == "chunk":
+    if mode == "chunk":
         lowered = lower_chunk()
         return {"chunk": compile_in_background(lambda: lowered)[0]}
-    raise ValueError(f"loop.PRECOMPILE must be True, 'chunk', 'all' or False, got {PRECOMPILE!r}")
+    raise ValueError(f"loop.PRECOMPILE must be 'auto', 'chunk', 'all', True or False, "
+                     f"got {PRECOMPILE!r}")
 
 
 def _precompile(built: _Built, key: jax.Array, length: int) -> dict[str, concurrent.futures.Future]:
