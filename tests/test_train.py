@@ -536,6 +536,30 @@ def test_schedule_compiles_modes(monkeypatch, mode, background, chunk_thread):
     assert "x" not in lowered_on and "y" not in lowered_on, lowered_on
 
 
+def test_cond_or_zeros_traces_its_branch_once_and_zeroes_the_skip():
+    """``step._cond_or_zeros`` runs ``fn`` or returns its first argument with zero metrics;
+    ``fn`` is traced once, not once for the skip branch's shapes and again for the cond (the
+    chunk's trace paid that for every round kind)."""
+    traces = []
+
+    def fn(x, y):
+        traces.append(1)
+        return x + y, {"m": (x * y).sum(), "n": jnp.ones((2,), jnp.int32)}
+
+    run = jax.jit(lambda p, x, y: step_lib._cond_or_zeros(p, fn, x, y))
+    x, y = jnp.arange(3.0), jnp.full((3,), 2.0)
+    out, m = run(True, x, y)
+    assert len(traces) == 1, f"fn traced {len(traces)} times"
+    np.testing.assert_allclose(out, x + y)
+    np.testing.assert_allclose(m["m"], 6.0)
+    np.testing.assert_array_equal(m["n"], [1, 1])
+    out, m = run(False, x, y)
+    np.testing.assert_allclose(out, x)
+    np.testing.assert_allclose(m["m"], 0.0)
+    np.testing.assert_array_equal(m["n"], [0, 0])
+    assert m["n"].dtype == jnp.int32, m["n"].dtype
+
+
 def test_batched_episodes_equal_the_per_episode_scan():
     """``make_batched_episodes`` (the time loop outside the vmaps) gives the episodes of
     ``make_episode`` vmapped over episodes and seeds (the scan inside, the form it replaced):

@@ -98,7 +98,13 @@ def _per_seed(fn: Callable, num_seeds: int, in_axes: Any = 0, sequential: bool =
 
 def _cond_or_zeros(pred: jax.Array, fn: Callable, *args):
     """``lax.cond(pred, fn, skip, *args)`` where ``fn(*args) -> (args[0]', metrics)`` and the
-    skipped branch returns ``args[0]`` unchanged with zero metrics of the same structure."""
+    skipped branch returns ``args[0]`` unchanged with zero metrics of the same structure.
+
+    ``fn`` is wrapped in ``jax.jit`` so that the ``eval_shape`` (for the skip branch's zeros)
+    and the cond's true branch share one trace (jit's trace cache; the nested jit is inlined
+    when lowering): traced twice, the model round, the planning round and the SAC updates
+    cost the chunk's trace ~2 s more on the 2-core CPU (session 49)."""
+    fn = jax.jit(fn)
     _, metrics_shape = jax.eval_shape(fn, *args)
 
     def skip(*a):
