@@ -678,7 +678,8 @@ def test_run_piece_records_eval_wall_stamps_and_start_overhead(tmp_path, monkeyp
     for meta in metas:
         assert meta["eval_wall_s"] == [[8, 0.1], [24, 0.3]]
     assert metas[0]["start_overhead_s"] == metas[0]["process_age_at_train_s"]
-    assert metas[1]["process_age_at_train_s"] >= metas[0]["process_age_at_train_s"] + 0.3
+    # /proc counts in clock ticks (10 ms), so two readings 0.3 s apart can differ by 0.29 s
+    assert metas[1]["process_age_at_train_s"] >= metas[0]["process_age_at_train_s"] + 0.28
     assert metas[1]["start_overhead_s"] < 0.25
 
 
