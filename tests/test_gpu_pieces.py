@@ -85,3 +85,41 @@ def test_untagged_run_keeps_the_old_names_and_a_cut_piece_reports_its_limit(tmp_
     assert r.returncode == 0, r.stdout + r.stderr
     assert (out / "pieces.tgz").exists()
     assert "reach sac rc=124" in (out / "card.txt").read_text()
+
+
+PY_STUB = """#!/usr/bin/env bash
+echo "args=$* serial=${SERIAL:-} xla=${XLA_FLAGS:-} cache=$JAX_COMPILATION_CACHE_DIR" \\
+  >> "$COMPILE_EVENTS"
+"""
+
+
+def test_compile_ab_driver_runs_each_arm_with_its_settings(tmp_path):
+    """``bench/gpu_compile_ab.sh``: every arm is one gpu_pieces.sh piece through the compile-
+    events wrapper with its own schedule / XLA flag / compile cache (``warm`` reuses
+    ``chunk``'s), all packed into one ``ab.tgz``; an unknown arm stops it with rc 2."""
+    py = tmp_path / "py"
+    py.write_text(PY_STUB)
+    py.chmod(0o755)
+    out, ab, cache = tmp_path / "out", tmp_path / "ab", tmp_path / "cache"
+    out.mkdir()
+    env = dict(os.environ, AB_SKIP_INSTALL="1", AB_DIR=str(ab), AB_CACHE=str(cache),
+               PYTHON=str(py), OUT=str(out), PATH="/usr/bin:/bin",
+               ARMS="chunk all serial at0 warm sac bogus")
+    r = subprocess.run(["bash", "bench/gpu_compile_ab.sh"], cwd=REPO, env=env,
+                       capture_output=True, text=True)
+    assert r.returncode == 2, (r.returncode, r.stderr[-500:])
+    assert "unknown arm bogus" in r.stderr, r.stderr[-500:]
+    arms = ("chunk", "all", "serial", "at0", "warm", "sac")
+    lines = {a: (ab / a / "events.jsonl").read_text() for a in arms}
+    assert "--precompile all" in lines["all"], lines["all"]
+    assert "--serial" in lines["serial"] and "serial=1" in lines["serial"], lines["serial"]
+    assert "xla=--xla_gpu_autotune_level=0" in lines["at0"], lines["at0"]
+    assert f"cache={cache}/jc_chunk" in lines["warm"], lines["warm"]
+    assert "--methods sac " in lines["sac"], lines["sac"]
+    for a in ("chunk", "all", "serial", "at0", "sac"):
+        assert f"cache={cache}/jc_{a}" in lines[a], (a, lines[a])
+        assert "--env-steps 16000" in lines[a], (a, lines[a])
+    with tarfile.open(out / "ab.tgz") as t:
+        names = {m.name.lstrip("./") for m in t.getmembers() if m.isfile()}
+    for a in arms:
+        assert f"{a}/pieces.tgz" in names and f"{a}/card.txt" in names, (a, sorted(names))
