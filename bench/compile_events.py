@@ -8,7 +8,8 @@ Usage (``bench/python_compile_events.sh`` wraps it as a ``$PY`` for
     python -m bench.compile_events [--serial | --precompile MODE] -m MODULE [ARGS...]
 
 ``--precompile MODE`` sets ``dexjax.train.loop.PRECOMPILE`` first: ``auto`` (the default),
-``chunk`` (the chunk traced first, compiled in the background), ``all`` (session 48's: the
+``chunk`` (the chunk traced first, compiled in the background), ``lowered`` (the chunk, then
+the evaluation episode, traced in turn, each compiled in the background), ``all`` (session 48's: the
 chunk and the evaluation episode on two background threads) or ``off`` (every program at
 its first call, one after another); ``--serial`` is ``--precompile off``. Lines go to the file
 ``$COMPILE_EVENTS`` (appended; stderr when unset)::
@@ -36,9 +37,9 @@ import sys
 import threading
 import time
 
-USAGE = ("usage: python -m bench.compile_events [--serial | --precompile auto|chunk|all|off] "
+USAGE = ("usage: python -m bench.compile_events [--serial | --precompile auto|chunk|lowered|all|off] "
          "-m MODULE [ARGS...]")
-_MODES = {"auto": "auto", "chunk": "chunk", "all": "all", "off": False}
+_MODES = {"auto": "auto", "chunk": "chunk", "lowered": "lowered", "all": "all", "off": False}
 _SPANS = {"/jax/core/compile/jaxpr_trace_duration": "trace",
           "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower",
           "/jax/core/compile/backend_compile_duration": "backend_compile"}

@@ -22,6 +22,9 @@
 #           run compiled with xla_gpu_enable_triton_gemm=False), emptied cache
 #   cublas0 "cublas" with XLA_FLAGS=--xla_gpu_autotune_level=0 (cuBLAS's own heuristic picks
 #           each gemm's algorithm: no autotuning at all), emptied cache
+#   lowered "chunk" with PRECOMPILE = "lowered" (session 51: the evaluation episode traced
+#           after the chunk on the main thread and compiled in the background too), emptied cache
+#   cublas0low  "cublas0" with PRECOMPILE = "lowered", emptied cache
 # An arm NAME_TAG (e.g. chunk_2) repeats arm NAME under its own folder and cache.
 # Everything comes back as $OUT/ab.tgz (re-packed after every arm, so an arm cut by the call's
 # limit loses only itself). Read: tar xzf ab.tgz; each arm's pieces.tgz into a study folder and
@@ -64,6 +67,9 @@ for a in $ARMS; do
       "XLA_FLAGS=--xla_gpu_enable_llvm_module_compilation_parallelism=true --xla_gpu_force_compilation_parallelism=16" ;;
     cublas) ARGS=$CUBLAS arm "$a" "$c" reach:hvat_sac_m4:170 ;;
     cublas0) ARGS=$CUBLAS arm "$a" "$c" reach:hvat_sac_m4:170 XLA_FLAGS=--xla_gpu_autotune_level=0 ;;
+    lowered) arm "$a" "$c" reach:hvat_sac_m4:170 PRECOMPILE=lowered ;;
+    cublas0low) ARGS=$CUBLAS arm "$a" "$c" reach:hvat_sac_m4:170 PRECOMPILE=lowered \
+      XLA_FLAGS=--xla_gpu_autotune_level=0 ;;
     *) echo "unknown arm $a" >&2; exit 2 ;;
   esac
 done

@@ -190,6 +190,10 @@ def test_compile_events_wrapper_logs_each_compile_and_the_persistent_cache(tmp_p
                              capture_output=True, text=True, cwd=root)
         assert bad.returncode == 2, (bad_args, bad.returncode)
         assert "usage" in bad.stderr, bad.stderr
+    from bench.compile_events import parse
+
+    for mode in ("auto", "chunk", "lowered", "all"):  # each schedule loop.PRECOMPILE takes
+        assert parse(["--precompile", mode, "-m", "m", "x"]) == (mode, "m", ["x"]), mode
 
 
 def test_serial_compiles_wrapper_runs_experiments_and_rejects_other_commands():

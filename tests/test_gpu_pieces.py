@@ -105,13 +105,13 @@ def test_compile_ab_driver_runs_each_arm_with_its_settings(tmp_path):
     env = dict(os.environ, AB_SKIP_INSTALL="1", AB_DIR=str(ab), AB_CACHE=str(cache),
                PYTHON=str(py), OUT=str(out), PATH="/usr/bin:/bin",
                ARMS="chunk all serial at0 warm sac at1 notriton llvmpar llvm16 cublas chunk_2 "
-                    "cublas0 bogus")
+                    "cublas0 lowered cublas0low bogus")
     r = subprocess.run(["bash", "bench/gpu_compile_ab.sh"], cwd=REPO, env=env,
                        capture_output=True, text=True)
     assert r.returncode == 2, (r.returncode, r.stderr[-500:])
     assert "unknown arm bogus" in r.stderr, r.stderr[-500:]
     arms = ("chunk", "all", "serial", "at0", "warm", "sac", "at1", "notriton", "llvmpar",
-            "llvm16", "cublas", "chunk_2", "cublas0")
+            "llvm16", "cublas", "chunk_2", "cublas0", "lowered", "cublas0low")
     lines = {a: (ab / a / "events.jsonl").read_text() for a in arms}
     assert "--precompile all" in lines["all"], lines["all"]
     assert "--serial" in lines["serial"] and "serial=1" in lines["serial"], lines["serial"]
@@ -129,11 +129,17 @@ def test_compile_ab_driver_runs_each_arm_with_its_settings(tmp_path):
     assert "xla_gpu_enable_triton_gemm" not in lines["cublas"], lines["cublas"]  # no XLA_FLAGS
     assert "train.triton_gemm=false" in lines["cublas0"], lines["cublas0"]
     assert "xla=--xla_gpu_autotune_level=0 cache=" in lines["cublas0"], lines["cublas0"]
+    assert "--precompile lowered" in lines["lowered"], lines["lowered"]
+    assert "--precompile lowered" in lines["cublas0low"], lines["cublas0low"]
+    assert "train.triton_gemm=false" in lines["cublas0low"], lines["cublas0low"]
+    assert "xla=--xla_gpu_autotune_level=0 cache=" in lines["cublas0low"], lines["cublas0low"]
     for a in arms:
+        if a not in ("lowered", "cublas0low"):
+            assert "--precompile lowered" not in lines[a], (a, lines[a])
         if not a.startswith("cublas"):
             assert "train.triton_gemm" not in lines[a], (a, lines[a])
     for a in ("chunk", "all", "serial", "at0", "sac", "at1", "notriton", "llvmpar", "llvm16",
-              "cublas", "chunk_2", "cublas0"):
+              "cublas", "chunk_2", "cublas0", "lowered", "cublas0low"):
         assert f"cache={cache}/jc_{a}" in lines[a], (a, lines[a])
         assert "--env-steps 16000" in lines[a], (a, lines[a])
     with tarfile.open(out / "ab.tgz") as t:

@@ -520,26 +520,57 @@ def test_switch_smoke(tmp_path, hvat, chi, seeds, compile_log):
         assert videos[0].stat().st_size > 0
 
 
+def test_lowered_schedule_compiles_each_program_once_in_the_background(tmp_path, monkeypatch,
+                                                                       compile_log):
+    """``PRECOMPILE = "lowered"`` through ``dexjax.train``: the chunk and the evaluation
+    episode each compile exactly once, on background threads (the calls reuse those
+    executables), while the initialiser compiles on the caller's thread."""
+    monkeypatch.setattr(train_loop, "PRECOMPILE", "lowered")
+    cfg = tiny(**{"train.hvat": False, "train.seed": 51, "train.run_dir": str(tmp_path),
+                  "train.checkpoint_every": 0, "train.total_env_steps": 64})
+    res = dexjax.train(cfg)
+    assert len(res.history) == 2 and np.isfinite(res.history[-1]["eval/return"]), res.history
+    for program in ("jit(run_chunk)", "jit(episodes)"):
+        threads = [th for p, th in compile_log if p == program]
+        assert len(threads) == 1, (program, compile_log)
+        assert threads[0].startswith("dexjax-compile"), (program, compile_log)
+    assert [th for p, th in compile_log if p == "jit(init)"] == ["MainThread"], compile_log
+
+
 _ALL = ({"chunk", "episodes"}, "dexjax-compile")
 
 
-@pytest.mark.parametrize("mode,background,chunk_thread", [
+@pytest.mark.parametrize("mode,background,lower_thread", [
     ("chunk", {"chunk"}, "MainThread"), ("all", *_ALL), (False, set(), None),
+    ("lowered", {"chunk", "episodes"}, "MainThread"),
     ("auto", *_ALL), (True, *_ALL)])  # "auto" (True) is "all" on the CPU backend
-def test_schedule_compiles_modes(monkeypatch, mode, background, chunk_thread):
+def test_schedule_compiles_modes(monkeypatch, mode, background, lower_thread):
     """``loop.PRECOMPILE``'s schedules: ``"chunk"`` lowers the chunk on the caller's thread
-    (its trace first and alone) and compiles it in the background; ``"all"`` lowers and
+    (its trace first and alone) and compiles it in the background; ``"lowered"`` lowers the
+    chunk and then the episode on the caller's thread and compiles each in the background,
+    the chunk's compile started before the episode is lowered; ``"all"`` lowers and
     compiles both programs on background threads, and is what ``"auto"`` / True pick on the
     CPU; False starts nothing; anything else is rejected before anything is lowered."""
     assert jax.default_backend() == "cpu"
     import threading
 
-    lowered_on = {}
+    lowered_on, compile_started = {}, {}
+    chunk_compiling = threading.Event()
+
+    class Lowered:  # a jax Lowered that says when its compile starts
+        def __init__(self, name, lowered):
+            self.name, self.lowered = name, lowered
+
+        def compile(self):
+            if self.name == "chunk":
+                chunk_compiling.set()
+            return self.lowered.compile()
 
     def lowering(name, fn):
         def thunk():
             lowered_on[name] = threading.current_thread().name
-            return fn.lower(jnp.ones(3))
+            compile_started[name] = chunk_compiling.wait(5.0) if name == "episodes" else None
+            return Lowered(name, fn.lower(jnp.ones(3)))
         return thunk
 
     chunk, episodes = jax.jit(lambda x: x + 1), jax.jit(lambda x: x * 2)
@@ -547,12 +578,12 @@ def test_schedule_compiles_modes(monkeypatch, mode, background, chunk_thread):
     got = train_loop.schedule_compiles(lowering("chunk", chunk), lowering("episodes", episodes))
     assert set(got) == background, got
     outs = {k: f.result()(jnp.ones(3)) for k, f in got.items()}
-    if "chunk" in outs:
-        np.testing.assert_allclose(outs["chunk"], 2.0)
-        assert lowered_on["chunk"].startswith(chunk_thread), lowered_on
-    if "episodes" in outs:
-        np.testing.assert_allclose(outs["episodes"], 2.0)
+    for name in outs:
+        np.testing.assert_allclose(outs[name], 2.0)
+        assert lowered_on[name].startswith(lower_thread), (name, lowered_on)
     assert set(lowered_on) == background, lowered_on
+    if mode == "lowered":  # the chunk compiles while the episode is lowered
+        assert compile_started["episodes"], "the chunk's compile had not started"
     monkeypatch.setattr(train_loop, "PRECOMPILE", "sometimes")
     with pytest.raises(ValueError, match="PRECOMPILE"):
         train_loop.schedule_compiles(lowering("x", chunk), lowering("y", episodes))

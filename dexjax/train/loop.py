@@ -184,11 +184,13 @@ def _build(cfg: Config) -> _Built:
 
 # How a cold start schedules its compiles (``schedule_compiles``), in this loop and in
 # ``onpolicy.py``'s: "chunk": the chunk traces first, alone, and compiles on a background
-# thread while the initialiser and the evaluation episode build and run; "all": the chunk and
-# the evaluation episode trace and compile on two background threads side by side with the
-# initialiser (session 48's schedule); "auto" (or True, the default): "all" on the CPU,
-# "chunk" on an accelerator, as measured in session 49; False: every program compiles at its
-# first call, one after another.
+# thread while the initialiser and the evaluation episode build and run; "lowered": the chunk
+# and then the evaluation episode trace and lower on the caller's thread, one after the
+# other, and each compiles on its own background thread as soon as it is lowered, while the
+# initialiser builds and runs; "all": the chunk and the evaluation episode trace and compile
+# on two background threads side by side with the initialiser (session 48's schedule);
+# "auto" (or True, the default): "all" on the CPU, "chunk" on an accelerator, as measured in
+# session 49; False: every program compiles at its first call, one after another.
 PRECOMPILE: bool | str = "auto"
 
 
@@ -214,7 +216,7 @@ def schedule_compiles(lower_chunk: Callable[[], Any],
                       lower_episodes: Callable[[], Any]) -> dict[str, concurrent.futures.Future]:
     """Starts the cold start's compiles as ``PRECOMPILE`` says; returns ``{program: future}``
     for those compiling in the background (``"chunk"``, and ``"episodes"`` under ``"all"``):
-    ``result()`` each before the first call of its program.
+    ``result()`` each before the first call of its program (``"lowered"`` returns both too).
 
     The chunk's trace, lowering and compile are the cold start's longest path, and tracing is
     Python under the GIL. Under ``"all"`` the chunk traces side by side with the initialiser
@@ -225,7 +227,12 @@ def schedule_compiles(lower_chunk: Callable[[], Any],
     trace took 8.7 s alone against 17.3 s side by side and the median seed reached 0.9 in
     78.9 s against 97.3 s ("chunk" wins); on the 2-core CPU, where the compiles themselves
     share two cores, ``make train``'s default config reached its first row in a median 80.5 s
-    against 77.5 s (3 pairs; "all" wins). ``"auto"`` picks by backend accordingly."""
+    against 77.5 s (3 pairs; "all" wins). ``"auto"`` picks by backend accordingly.
+    ``"lowered"`` keeps ``"chunk"``'s lone trace and takes the evaluation episode's compile off
+    the caller's thread as well (its trace and lowering stay there, after the chunk's): under
+    ``"chunk"`` the initialiser's and the episode's compiles run one after the other there
+    (session 50, H200: 13.0 s + 14.0 s, ending with the chunk's 32.4 s compile), a path
+    that becomes the longest once the chunk compiles faster."""
     mode = PRECOMPILE
     if mode is True or mode == "auto":
         mode = "all" if jax.default_backend() == "cpu" else "chunk"
@@ -237,7 +244,12 @@ def schedule_compiles(lower_chunk: Callable[[], Any],
     if mode == "chunk":
         lowered = lower_chunk()
         return {"chunk": compile_in_background(lambda: lowered)[0]}
-    raise ValueError(f"loop.PRECOMPILE must be 'auto', 'chunk', 'all', True or False, "
+    if mode == "lowered":
+        chunk = lower_chunk()
+        compiling = {"chunk": compile_in_background(lambda: chunk)[0]}
+        episodes = lower_episodes()
+        return compiling | {"episodes": compile_in_background(lambda: episodes)[0]}
+    raise ValueError(f"loop.PRECOMPILE must be 'auto', 'chunk', 'lowered', 'all', True or False, "
                      f"got {PRECOMPILE!r}")
 
 
