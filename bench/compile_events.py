@@ -37,8 +37,8 @@ import sys
 import threading
 import time
 
-USAGE = ("usage: python -m bench.compile_events [--serial | --precompile auto|chunk|lowered|all|off] "
-         "-m MODULE [ARGS...]")
+USAGE = ("usage: python -m bench.compile_events "
+         "[--serial | --precompile auto|chunk|lowered|all|off] -m MODULE [ARGS...]")
 _MODES = {"auto": "auto", "chunk": "chunk", "lowered": "lowered", "all": "all", "off": False}
 _SPANS = {"/jax/core/compile/jaxpr_trace_duration": "trace",
           "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower",
