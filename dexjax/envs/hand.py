@@ -141,20 +141,44 @@ class Hand:
         """Model state ``s [state_size]`` of ``d`` (its qpos, qvel, ctrl); returns the
         kinematics-updated Data too."""
         d = self.kinematics(d)
-        q, qd = d.qpos[self.hand_qpos], d.qvel[self.hand_dof]
         tip, tipv = self.tips(d)
+        return d, self._s(d, tip, tipv)
+
+    def s_at_rest(self, d: mjx.Data, tip: jax.Array) -> jax.Array:
+        """``s_from_data(d)[1]`` of a Data at rest (``d.qvel`` all zero, as a reset's) whose
+        fingertip positions ``tip [2, 3]`` are known (``tips_at(d.qpos[None])[0]``): the tip
+        velocities ``J qvel`` are exactly zero, so neither the Jacobians nor ``com_pos`` run.
+
+        The environment's reset uses it (``HandEnv._reset``): one kinematics pass over its
+        start pose and its goal pose together, instead of three passes (the start's
+        kinematics and ``com_pos``, the goal's kinematics) in every auto-reset of the train
+        step (session 51: the chunk's program ~12% smaller)."""
+        return self._s(d, tip, jnp.zeros_like(tip))
+
+    def _s(self, d: mjx.Data, tip: jax.Array, tipv: jax.Array) -> jax.Array:
+        """The layout of ``s`` (``S_*``): ``d``'s joints and servo torques, fingertip
+        positions and velocities ``tip, tipv [2, 3]`` and, with a pointer, its angle."""
+        q, qd = d.qpos[self.hand_qpos], d.qvel[self.hand_dof]
         parts = [q, qd / JOINT_VEL_SCALE, self.torques(q, qd, d.ctrl) / TORQUE_SCALE,
                  tip.reshape(-1) / TIP_POS_SCALE, tipv.reshape(-1) / TIP_VEL_SCALE]
         if self.has_pointer:
             th = d.qpos[self.pointer_qpos]
             parts.append(jnp.stack([jnp.cos(th), jnp.sin(th),
                                     d.qvel[self.pointer_dof] / POINTER_VEL_SCALE]))
-        return d, jnp.concatenate(parts)
+        return jnp.concatenate(parts)
 
     def fk_tips(self, q_hand: jax.Array) -> jax.Array:
         """Forward kinematics: ``[6]`` hand joint angles -> ``[2, 3]`` fingertip positions (m)."""
         d = self.d0.replace(qpos=self.d0.qpos.at[self.hand_qpos].set(q_hand))
         return mjx.kinematics(self.mx, d).site_xpos[self.tip_site]
+
+    def tips_at(self, qpos: jax.Array) -> jax.Array:
+        """Forward kinematics of whole poses: ``qpos [K, nq]`` -> fingertip positions
+        ``[K, 2, 3]`` (m), the K poses in one vmapped kinematics pass."""
+        def tips(q):
+            return mjx.kinematics(self.mx, self.d0.replace(qpos=q)).site_xpos[self.tip_site]
+
+        return jax.vmap(tips)(qpos)
 
     # ------------------------------------------------------------------ flat physics state
     def to_x(self, d: mjx.Data) -> jax.Array:
