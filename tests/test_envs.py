@@ -226,6 +226,26 @@ def test_reach_goals_are_reachable():
         np.testing.assert_allclose(goal, d.site_xpos[env.hand.tip_site], atol=1e-5)
 
 
+@pytest.mark.parametrize("task", ["reach", "pointer"])
+def test_reset_state_equals_the_full_kinematics_pass(task):
+    """The reset's one kinematics pass over its start and goal poses (``Hand.s_at_rest``,
+    ``Hand.tips_at``) gives the ``s`` of the full pass (kinematics, ``com_pos``, the tip
+    Jacobians) on the same start Data, tip velocities exactly zero, and the goal that
+    ``sample_goal`` draws with the same key."""
+    env = E.make(task)
+    for i in range(3):
+        key = jax.random.PRNGKey(20 + i)
+        st = env.reset(key)
+        _, k_phys, k_goal = jax.random.split(key, 3)   # the same split as env.reset
+        _, s_full = env.hand.s_from_data(env._initial_data(k_phys))
+        np.testing.assert_allclose(st.s, s_full, atol=1e-6, err_msg=f"{task} key {i}: s")
+        np.testing.assert_array_equal(st.s[H.S_TIPV], 0.0)
+        np.testing.assert_allclose(st.goal, env.sample_goal(k_goal), atol=1e-6,
+                                   err_msg=f"{task} key {i}: goal")
+        np.testing.assert_allclose(st.obs, env.obs(s_full, env.sample_goal(k_goal)),
+                                   atol=1e-5, err_msg=f"{task} key {i}: obs")
+
+
 # ---------------------------------------------------------------------- bad input
 def test_bad_input_errors():
     with pytest.raises(ValueError, match="unknown task 'juggle'.*reach.*pointer"):
