@@ -227,23 +227,65 @@ def test_reach_goals_are_reachable():
 
 
 @pytest.mark.parametrize("task", ["reach", "pointer"])
-def test_reset_state_equals_the_full_kinematics_pass(task):
-    """The reset's one kinematics pass over its start and goal poses (``Hand.s_at_rest``,
-    ``Hand.tips_at``) gives the ``s`` of the full pass (kinematics, ``com_pos``, the tip
-    Jacobians) on the same start Data, tip velocities exactly zero, and the goal that
-    ``sample_goal`` draws with the same key."""
+def test_fingertips_match_mujoco_c_kinematics_and_jacobians(task):
+    """``s``'s fingertip blocks (``dexjax.envs.fk``'s closed-form hinge chains) equal MuJoCo
+    C's ``mj_forward`` site positions and ``mj_jacSite @ qvel`` velocities at random poses
+    and velocities (every joint, the pointer's too); a reset's tip velocities are zero."""
+    from dexjax.envs import fk
+
     env = E.make(task)
-    for i in range(3):
-        key = jax.random.PRNGKey(20 + i)
-        st = env.reset(key)
-        _, k_phys, k_goal = jax.random.split(key, 3)   # the same split as env.reset
-        _, s_full = env.hand.s_from_data(env._initial_data(k_phys))
-        np.testing.assert_allclose(st.s, s_full, atol=1e-6, err_msg=f"{task} key {i}: s")
-        np.testing.assert_array_equal(st.s[H.S_TIPV], 0.0)
-        np.testing.assert_allclose(st.goal, env.sample_goal(k_goal), atol=1e-6,
-                                   err_msg=f"{task} key {i}: goal")
-        np.testing.assert_allclose(st.obs, env.obs(s_full, env.sample_goal(k_goal)),
-                                   atol=1e-5, err_msg=f"{task} key {i}: obs")
+    m, h = env.mj_model, env.hand
+    d = mujoco.MjData(m)
+    rng = np.random.default_rng(7)
+    for i in range(8):
+        d.qpos[:] = rng.uniform(-1.5, 1.5, m.nq)
+        d.qvel[:] = rng.uniform(-5.0, 5.0, m.nv)
+        mujoco.mj_forward(m, d)
+        pos_c = d.site_xpos[h.tip_site]
+        vel_c = []
+        for site in h.tip_site:
+            jacp = np.zeros((3, m.nv))
+            mujoco.mj_jacSite(m, d, jacp, None, int(site))
+            vel_c.append(jacp @ d.qvel)
+        data = h.d0.replace(qpos=jnp.asarray(d.qpos, jnp.float32),
+                            qvel=jnp.asarray(d.qvel, jnp.float32))
+        s = h.s_from_data(data)[1]
+        np.testing.assert_allclose(np.asarray(s[H.S_TIP]) * H.TIP_POS_SCALE,
+                                   pos_c.reshape(-1), atol=1e-6, err_msg=f"{task} {i}: tips")
+        np.testing.assert_allclose(np.asarray(s[H.S_TIPV]) * H.TIP_VEL_SCALE,
+                                   np.reshape(vel_c, -1), atol=1e-5,
+                                   err_msg=f"{task} {i}: tip velocities")
+    st = env.reset(jax.random.PRNGKey(3))
+    np.testing.assert_array_equal(st.s[H.S_TIPV], 0.0)
+    with pytest.raises(ValueError, match="not one of the given joints"):
+        fk.tip_chains(m, h.tip_site, [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT,
+                                                       "f1_abd")])
+
+
+def test_fingertip_chains_off_centre_hinges_and_a_non_hinge_joint():
+    """The closed form on a chain the hand does not have (rotated bodies, off-centre hinge
+    anchors, a nonzero reference angle) equals ``mj_kinematics``; a slide joint on a tip's
+    chain is refused by name."""
+    from dexjax.envs import fk
+
+    m = mujoco.MjModel.from_xml_string("""<mujoco><worldbody>
+      <body pos="0.1 0.2 0.3" euler="0.3 -0.2 0.5">
+        <joint name="a" axis="0 1 1" pos="0.02 0 -0.01" ref="0.2"/><geom size="0.01"/>
+        <body pos="0 0.05 0.04" euler="-0.4 0.1 0.2">
+          <joint name="b" axis="1 0 0.3" pos="0 0.01 0.03"/><geom size="0.01"/>
+          <site name="tip" pos="0.01 0.02 0.06"/></body></body></worldbody></mujoco>""")
+    chains = fk.tip_chains(m, [0], [0, 1])
+    d = mujoco.MjData(m)
+    for q in ([0.0, 0.0], [0.7, -1.1], [-2.0, 2.5]):
+        d.qpos[:] = q
+        mujoco.mj_kinematics(m, d)
+        np.testing.assert_allclose(fk.tip_positions(chains, jnp.asarray(q, jnp.float32))[0],
+                                   d.site_xpos[0], atol=1e-6, err_msg=str(q))
+    m = mujoco.MjModel.from_xml_string(
+        '<mujoco><worldbody><body><joint name="rail" type="slide" axis="1 0 0"/>'
+        '<geom size="0.01"/><site name="tip"/></body></worldbody></mujoco>')
+    with pytest.raises(ValueError, match="hinge joints only.*'rail'"):
+        fk.tip_chains(m, [0], [0])
 
 
 # ---------------------------------------------------------------------- bad input

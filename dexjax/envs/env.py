@@ -175,19 +175,9 @@ class HandEnv:
         return h.d0.replace(qpos=qpos, qvel=jnp.zeros_like(h.d0.qvel), ctrl=q_hand)
 
     def _reset(self, key: jax.Array) -> EnvState:
-        # The start pose is at rest and a reach goal is the forward kinematics of a pose:
-        # both poses go through one kinematics pass (``Hand.s_at_rest``). The returned Data
-        # holds the start's qpos / qvel / ctrl; ``step`` recomputes everything derived.
         k_next, k_phys, k_goal = jax.random.split(key, 3)
-        h = self.hand
-        data = self._initial_data(k_phys)
-        goal_angles = getattr(self.task, "goal_angles", None)  # a goal drawn as a pose
-        poses = [data.qpos]
-        if goal_angles is not None:
-            poses.append(h.d0.qpos.at[h.hand_qpos].set(goal_angles(h, k_goal)))
-        tips = h.tips_at(jnp.stack(poses))
-        s = h.s_at_rest(data, tips[0])
-        goal = tips[1].reshape(-1) if goal_angles is not None else self.sample_goal(k_goal)
+        data, s = self.hand.s_from_data(self._initial_data(k_phys))
+        goal = self.sample_goal(k_goal)
         zero = jnp.zeros(())
         a0 = jnp.zeros(self.action_size)
         metrics = self._metrics(s, a0, goal, zero, zero)

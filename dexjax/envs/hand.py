@@ -15,8 +15,9 @@ pointer (pointer)     3      cos(theta), sin(theta), theta_dot           -, -, /
 
 so ``state_size`` is 30 for reach and 33 for pointer. The torques are those the servos apply in
 the state (``kp (ctrl - q) - kv q_dot`` clipped to the force range), so they depend on the
-action that set ``ctrl``. ``s`` is computed from ``qpos``, ``qvel`` and ``ctrl`` with one
-kinematics pass (no sensor read-out, whose values lag one sub-step behind ``mjx.step``).
+action that set ``ctrl``. ``s`` is computed from ``qpos``, ``qvel`` and ``ctrl``: the fingertips
+by the closed-form kinematics of their hinge chains (``dexjax.envs.fk``; no sensor read-out,
+whose values lag one sub-step behind ``mjx.step``).
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ import numpy as np
 from mujoco import mjx
 
 from dexjax.config import EnvConfig
+from dexjax.envs import fk
 from dexjax.envs.assets import xml_path
 
 JOINTS = ("f1_abd", "f1_flex1", "f1_flex2", "f2_abd", "f2_flex1", "f2_flex2")
@@ -98,6 +100,7 @@ class Hand:
         self.tip_site = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, t)
                                   for t in TIPS])
         self.tip_body = np.array(m.site_bodyid[self.tip_site])
+        self.chains = fk.tip_chains(m, self.tip_site, jid)  # q's slots in JOINTS order
         lo, hi = m.actuator_ctrlrange[:, 0], m.actuator_ctrlrange[:, 1]
         self.ctrl_mid = jnp.asarray((lo + hi) / 2)
         self.ctrl_half = jnp.asarray((hi - lo) / 2)
@@ -117,47 +120,18 @@ class Hand:
         return self.ctrl_mid + a * self.ctrl_half
 
     # ------------------------------------------------------------------ physics -> s
-    def kinematics(self, d: mjx.Data) -> mjx.Data:
-        """Positions-only pass: body/site poses, ``cdof`` and ``subtree_com`` for Jacobians."""
-        d = mjx.kinematics(self.mx, d)
-        return mjx.com_pos(self.mx, d)
-
-    def tips(self, d: mjx.Data) -> tuple[jax.Array, jax.Array]:
-        """Fingertip positions and velocities ``([2, 3], [2, 3])`` of a kinematics-updated Data."""
-        pos = d.site_xpos[self.tip_site]
-
-        def vel(p, b):
-            jacp, _ = mjx.jac(self.mx, d, p, b)
-            return jacp.T @ d.qvel
-
-        return pos, jax.vmap(vel)(pos, jnp.asarray(self.tip_body))
-
     def torques(self, q: jax.Array, qd: jax.Array, ctrl: jax.Array) -> jax.Array:
         """Servo torques ``gain ctrl + b0 + b1 q + b2 q_dot`` clipped to the force range."""
         f = self.gain * ctrl + self.bias[:, 0] + self.bias[:, 1] * q + self.bias[:, 2] * qd
         return jnp.clip(f, self.force_lo, self.force_hi)
 
     def s_from_data(self, d: mjx.Data) -> tuple[mjx.Data, jax.Array]:
-        """Model state ``s [state_size]`` of ``d`` (its qpos, qvel, ctrl); returns the
-        kinematics-updated Data too."""
-        d = self.kinematics(d)
-        tip, tipv = self.tips(d)
-        return d, self._s(d, tip, tipv)
+        """Model state ``s [state_size]`` of ``d`` (its qpos, qvel, ctrl), and ``d`` itself.
 
-    def s_at_rest(self, d: mjx.Data, tip: jax.Array) -> jax.Array:
-        """``s_from_data(d)[1]`` of a Data at rest (``d.qvel`` all zero, as a reset's) whose
-        fingertip positions ``tip [2, 3]`` are known (``tips_at(d.qpos[None])[0]``): the tip
-        velocities ``J qvel`` are exactly zero, so neither the Jacobians nor ``com_pos`` run.
-
-        The environment's reset uses it (``HandEnv._reset``): one kinematics pass over its
-        start pose and its goal pose together, instead of three passes (the start's
-        kinematics and ``com_pos``, the goal's kinematics) in every auto-reset of the train
-        step (session 51: the chunk's program ~12% smaller)."""
-        return self._s(d, tip, jnp.zeros_like(tip))
-
-    def _s(self, d: mjx.Data, tip: jax.Array, tipv: jax.Array) -> jax.Array:
-        """The layout of ``s`` (``S_*``): ``d``'s joints and servo torques, fingertip
-        positions and velocities ``tip, tipv [2, 3]`` and, with a pointer, its angle."""
+        The fingertips come from the closed-form chains (``dexjax.envs.fk``), not from
+        ``mjx.kinematics``: ``d``'s derived fields (body poses, site positions) are left as
+        they were, and ``step`` recomputes them from qpos (tested against MuJoCo C)."""
+        tip, tipv = fk.tip_motion(self.chains, d.qpos[self.hand_qpos], d.qvel[self.hand_dof])
         q, qd = d.qpos[self.hand_qpos], d.qvel[self.hand_dof]
         parts = [q, qd / JOINT_VEL_SCALE, self.torques(q, qd, d.ctrl) / TORQUE_SCALE,
                  tip.reshape(-1) / TIP_POS_SCALE, tipv.reshape(-1) / TIP_VEL_SCALE]
@@ -165,20 +139,11 @@ class Hand:
             th = d.qpos[self.pointer_qpos]
             parts.append(jnp.stack([jnp.cos(th), jnp.sin(th),
                                     d.qvel[self.pointer_dof] / POINTER_VEL_SCALE]))
-        return jnp.concatenate(parts)
+        return d, jnp.concatenate(parts)
 
     def fk_tips(self, q_hand: jax.Array) -> jax.Array:
         """Forward kinematics: ``[6]`` hand joint angles -> ``[2, 3]`` fingertip positions (m)."""
-        d = self.d0.replace(qpos=self.d0.qpos.at[self.hand_qpos].set(q_hand))
-        return mjx.kinematics(self.mx, d).site_xpos[self.tip_site]
-
-    def tips_at(self, qpos: jax.Array) -> jax.Array:
-        """Forward kinematics of whole poses: ``qpos [K, nq]`` -> fingertip positions
-        ``[K, 2, 3]`` (m), the K poses in one vmapped kinematics pass."""
-        def tips(q):
-            return mjx.kinematics(self.mx, self.d0.replace(qpos=q)).site_xpos[self.tip_site]
-
-        return jax.vmap(tips)(qpos)
+        return fk.tip_positions(self.chains, q_hand)
 
     # ------------------------------------------------------------------ flat physics state
     def to_x(self, d: mjx.Data) -> jax.Array:
