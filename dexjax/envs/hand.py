@@ -99,7 +99,6 @@ class Hand:
             self.pointer_dof = int(m.jnt_dofadr[pj])
         self.tip_site = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, t)
                                   for t in TIPS])
-        self.tip_body = np.array(m.site_bodyid[self.tip_site])
         self.chains = fk.tip_chains(m, self.tip_site, jid)  # q's slots in JOINTS order
         lo, hi = m.actuator_ctrlrange[:, 0], m.actuator_ctrlrange[:, 1]
         self.ctrl_mid = jnp.asarray((lo + hi) / 2)
