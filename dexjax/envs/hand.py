@@ -130,8 +130,8 @@ class Hand:
         The fingertips come from the closed-form chains (``dexjax.envs.fk``), not from
         ``mjx.kinematics``: ``d``'s derived fields (body poses, site positions) are left as
         they were, and ``step`` recomputes them from qpos (tested against MuJoCo C)."""
-        tip, tipv = fk.tip_motion(self.chains, d.qpos[self.hand_qpos], d.qvel[self.hand_dof])
         q, qd = d.qpos[self.hand_qpos], d.qvel[self.hand_dof]
+        tip, tipv = fk.tip_motion(self.chains, q, qd)
         parts = [q, qd / JOINT_VEL_SCALE, self.torques(q, qd, d.ctrl) / TORQUE_SCALE,
                  tip.reshape(-1) / TIP_POS_SCALE, tipv.reshape(-1) / TIP_VEL_SCALE]
         if self.has_pointer:
