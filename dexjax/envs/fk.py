@@ -79,9 +79,10 @@ def tip_chains(m: mujoco.MjModel, sites, joints) -> TipChains:
 
 def _rotation(axis: np.ndarray, angle: jax.Array) -> jax.Array:
     """``[3, 3]`` rotation by ``angle`` about the unit ``axis`` (Rodrigues)."""
-    k = jnp.asarray(np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]],
-                              [-axis[1], axis[0], 0.0]], np.float32))
-    return jnp.eye(3) + jnp.sin(angle) * k + (1.0 - jnp.cos(angle)) * (k @ k)
+    k = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+    # the constant matrices on the host (numpy), only the angle's terms in the program
+    return (np.eye(3, dtype=np.float32) + jnp.sin(angle) * k.astype(np.float32)
+            + (1.0 - jnp.cos(angle)) * (k @ k).astype(np.float32))
 
 
 def tip_positions(chains: TipChains, q: jax.Array) -> jax.Array:
