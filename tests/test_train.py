@@ -520,6 +520,56 @@ def test_switch_smoke(tmp_path, hvat, chi, seeds, compile_log):
         assert videos[0].stat().st_size > 0
 
 
+_BEFORE_TRACE = """
+import json, sys, traceback
+import jax
+from jax._src import monitoring
+compiles = []
+
+def span(event, start, end, **kw):
+    if event.endswith("backend_compile_duration") or "backend_compile" in event:
+        frames = [f for f in traceback.extract_stack() if "/dexjax/" in f.filename]
+        compiles.append([kw.get("fun_name"), frames[-1].line if frames else ""])
+
+monitoring.register_event_time_span_listener(span)
+from tests.test_train import tiny
+from dexjax.train import loop
+
+def stop(*a, **k):
+    print(json.dumps({"compiles": compiles, "orbax": "orbax.checkpoint" in sys.modules}))
+    sys.exit(0)
+
+loop.schedule_compiles = stop
+import dexjax
+dexjax.train(tiny(**{"train.run_dir": sys.argv[1]}))
+"""
+
+
+def test_no_eager_device_op_before_the_chunk_trace_but_mjx_setup(tmp_path):
+    """Between ``dexjax.train``'s start and the chunk's trace nothing runs on the device but
+    MJX's own model and data set-up: every eager op there is a small compile on the cold
+    start's longest path (session 52: the evaluation keys, ``PRNGKey``, the hand's constants
+    and the replay example took 18 of them), and orbax is not imported yet. A fresh process,
+    so no earlier test's eager compile is cached; fails when any of those comes back."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    r = subprocess.run([sys.executable, "-c", _BEFORE_TRACE, str(tmp_path)], cwd=root,
+                       capture_output=True, text=True, timeout=300,
+                       env={**os.environ, "PYTHONPATH": root})
+    assert r.returncode == 0, r.stderr[-3000:]
+    seen = json.loads(r.stdout.strip().splitlines()[-1])
+    compiles = seen["compiles"]
+    # orbax's import (~0.4 s) waits until the chunk is compiling too
+    assert not seen["orbax"], "orbax was imported before the chunk's trace"
+    allowed = ("put_model(", "make_data(")
+    stray = [c for c in compiles if not any(a in c[1] for a in allowed)]
+    assert not stray, f"eager compiles before the chunk's trace: {stray}"
+
+
 def test_lowered_schedule_compiles_each_program_once_in_the_background(tmp_path, monkeypatch,
                                                                        compile_log):
     """``PRECOMPILE = "lowered"`` through ``dexjax.train``: the chunk and the evaluation

@@ -100,15 +100,18 @@ class Hand:
         self.tip_site = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, t)
                                   for t in TIPS])
         self.chains = fk.tip_chains(m, self.tip_site, jid)  # q's slots in JOINTS order
+        # Host (numpy float32) constants: a jnp.asarray here is an eager device op, i.e. one
+        # more small compile before the train chunk's trace can start (session 52).
+        f32 = lambda x: np.asarray(x, np.float32)
         lo, hi = m.actuator_ctrlrange[:, 0], m.actuator_ctrlrange[:, 1]
-        self.ctrl_mid = jnp.asarray((lo + hi) / 2)
-        self.ctrl_half = jnp.asarray((hi - lo) / 2)
-        self.joint_lo = jnp.asarray(m.jnt_range[jid, 0])
-        self.joint_hi = jnp.asarray(m.jnt_range[jid, 1])
-        self.gain = jnp.asarray(m.actuator_gainprm[:, 0])
-        self.bias = jnp.asarray(m.actuator_biasprm[:, :3])
-        self.force_lo = jnp.asarray(m.actuator_forcerange[:, 0])
-        self.force_hi = jnp.asarray(m.actuator_forcerange[:, 1])
+        self.ctrl_mid = f32((lo + hi) / 2)
+        self.ctrl_half = f32((hi - lo) / 2)
+        self.joint_lo = f32(m.jnt_range[jid, 0])
+        self.joint_hi = f32(m.jnt_range[jid, 1])
+        self.gain = f32(m.actuator_gainprm[:, 0])
+        self.bias = f32(m.actuator_biasprm[:, :3])
+        self.force_lo = f32(m.actuator_forcerange[:, 0])
+        self.force_hi = f32(m.actuator_forcerange[:, 1])
         self.d0 = mjx.make_data(self.mx)
         self.state_size = HAND_STATE_SIZE + (3 if self.has_pointer else 0)
         self.nx = m.nq + 2 * m.nv

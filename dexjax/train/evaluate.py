@@ -122,8 +122,11 @@ def make_evaluator(env, agent, num_episodes: int, length: int, seed: int,
     random-only program; both give the same returns up to float rounding. Both run
     ``make_batched_episodes`` (the time loop outermost).
     """
-    keys = eval_keys(seed, num_episodes)
-    act_keys = jax.random.split(jax.random.fold_in(keys[0], 1), num_episodes)
+    def episode_keys():
+        # Inside the jitted programs, not at build time: eager key ops before the train
+        # chunk's trace are small compiles on the cold start's longest path (session 52).
+        keys = eval_keys(seed, num_episodes)
+        return keys, jax.random.split(jax.random.fold_in(keys[0], 1), num_episodes)
 
     def uniform(k):
         return jax.random.uniform(k, (env.action_size,), minval=-1.0, maxval=1.0)
@@ -141,11 +144,11 @@ def make_evaluator(env, agent, num_episodes: int, length: int, seed: int,
     @jit
     def episodes(agent_states, random):
         num = jax.tree.leaves(agent_states)[0].shape[0]
-        return policy_eps((agent_states, random), (0, None), num, keys, act_keys)
+        return policy_eps((agent_states, random), (0, None), num, *episode_keys())
 
     @jit
     def random_only():
-        metrics, _ = random_eps(None, None, 1, keys, act_keys)
+        metrics, _ = random_eps(None, None, 1, *episode_keys())
         return jax.tree.map(lambda x: x[0], metrics)
 
     def evaluate(agent_states):

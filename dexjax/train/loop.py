@@ -171,7 +171,7 @@ def _build(cfg: Config) -> _Built:
     # --- parallel (issue 9): the state placed on the data mesh (env, replay rows split;
     # the rest replicated), the same train_step pinned to that placement (sharding.py).
     mesh = sharding.make_mesh(cfg)
-    shardings = sharding.state_shardings(jax.eval_shape(init, jax.random.PRNGKey(t.seed)), mesh)
+    shardings = sharding.state_shardings(jax.eval_shape(init, _abstract_key()), mesh)
     train_step = sharding.constrain_step(train_step, shardings, mesh)
     # --- end parallel
     built = _Built(eval_env, agent, evaluate, evaluate_random, init, train_step, shardings,
@@ -253,10 +253,17 @@ def schedule_compiles(lower_chunk: Callable[[], Any],
                      f"got {PRECOMPILE!r}")
 
 
-def _precompile(built: _Built, key: jax.Array, length: int) -> dict[str, concurrent.futures.Future]:
+def _abstract_key() -> jax.ShapeDtypeStruct:
+    """The shape and dtype of ``jax.random.PRNGKey(seed)``, without running it: an eager
+    ``PRNGKey`` is a small compile of its own, and the programs' abstract state needs none."""
+    return jax.eval_shape(lambda: jax.random.PRNGKey(0))
+
+
+def _precompile(built: _Built, length: int) -> dict[str, concurrent.futures.Future]:
     """``schedule_compiles`` for the chunk of ``length`` train steps and the evaluation
-    episode, on the state ``init(key)`` placed on ``built.shardings``."""
-    shapes = jax.eval_shape(built.init, key)
+    episode, on the state ``init(key)`` placed on ``built.shardings`` (abstractly: no device
+    op runs before the chunk's trace)."""
+    shapes = jax.eval_shape(built.init, _abstract_key())
     abstract = jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s),
                             shapes, built.shardings)
     return schedule_compiles(
@@ -304,7 +311,6 @@ def train(cfg: Config, resume: str | None = None) -> TrainResult:
         from dexjax.train.onpolicy import train_from_config
 
         return train_from_config(cfg)
-    from dexjax.checkpoint import Checkpointer
     from dexjax.logging import RunLogger, plot_learning_curve, read_jsonl
 
     # --- parallel (issue 9): processes join before anything touches a device.
@@ -333,7 +339,11 @@ def train(cfg: Config, resume: str | None = None) -> TrainResult:
     built = _build(cfg)
     eval_env, evaluate, evaluate_random = built.eval_env, built.evaluate, built.evaluate_random
     shardings, train_step = built.shardings, built.train_step
-    compiling = _precompile(built, jax.random.PRNGKey(t.seed), t.chunk_length)
+    compiling = _precompile(built, t.chunk_length)
+    # Imported once the chunk is compiling: orbax's import (~0.4 s) is off the cold start's
+    # longest path here (session 52).
+    from dexjax.checkpoint import Checkpointer
+
     state = sharding.init_sharded(built.init, jax.random.PRNGKey(t.seed), shardings,
                                   built.compiler_options)
     steps_per_chunk = t.chunk_length * t.num_envs

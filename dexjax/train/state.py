@@ -12,7 +12,7 @@ from __future__ import annotations
 from typing import Any
 
 import jax
-import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from dexjax import replay
@@ -62,9 +62,10 @@ class TrainState:
 
 
 def example_transition(env) -> Transition:
-    """A zero ``Transition`` row with the env's sizes (the replay buffers' example)."""
-    z = lambda n: jnp.zeros((n,), jnp.float32)
-    s = jnp.float32(0.0)
+    """A zero ``Transition`` row with the env's sizes (the replay buffers' example), as host
+    (numpy) arrays: only its shapes and dtypes are read, and no eager device op runs."""
+    z = lambda n: np.zeros((n,), np.float32)
+    s = np.float32(0.0)
     return Transition(obs=z(env.observation_size), action=z(env.action_size), reward=s,
                       next_obs=z(env.observation_size), terminated=s, truncated=s,
                       s=z(env.state_size), next_s=z(env.state_size), goal=z(env.goal_size),
