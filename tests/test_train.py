@@ -527,7 +527,7 @@ from jax._src import monitoring
 compiles = []
 
 def span(event, start, end, **kw):
-    if event.endswith("backend_compile_duration") or "backend_compile" in event:
+    if "backend_compile" in event:
         frames = [f for f in traceback.extract_stack() if "/dexjax/" in f.filename]
         compiles.append([kw.get("fun_name"), frames[-1].line if frames else ""])
 
