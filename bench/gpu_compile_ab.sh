@@ -25,6 +25,11 @@
 #   lowered "chunk" with PRECOMPILE = "lowered" (session 51: the evaluation episode traced
 #           after the chunk on the main thread and compiled in the background too), emptied cache
 #   cublas0low  "cublas0" with PRECOMPILE = "lowered", emptied cache
+#   tuned   "chunk" on an emptied compile cache seeded with nothing but the XLA per-fusion
+#           autotuning results that an earlier `chunk` arm of this host left in
+#           $C/jc_chunk/xla_gpu_per_fusion_autotune_cache_dir (session 53: a shipped
+#           autotune table, the compile itself still cold); stops with rc 3 without them
+# Each arm's autotune results (if any) come back as <arm>/autotune.tgz.
 # An arm NAME_TAG (e.g. chunk_2) repeats arm NAME under its own folder and cache.
 # Everything comes back as $OUT/ab.tgz (re-packed after every arm, so an arm cut by the call's
 # limit loses only itself). Read: tar xzf ab.tgz; each arm's pieces.tgz into a study folder and
@@ -47,9 +52,11 @@ arm() {  # tag cache spec [VAR=value ...]
   env "$@" COMPILE_EVENTS="$R/$tag/events.jsonl" JAX_COMPILATION_CACHE_DIR="$cache" \
     OUT="$R/$tag" PIECES_DIR="/tmp/pieces_$tag" COMPARE_ARGS="$ARGS" SKIP_INSTALL=1 \
     PY="$PWD/bench/python_compile_events.sh" bash experiments/gpu_pieces.sh "$spec"
+  [ -d "$cache/$AT" ] && tar czf "$R/$tag/autotune.tgz" -C "$cache" "$AT"
   tar czf "$OUT/ab.tgz" -C "$R" .
 }
 CUBLAS="${ARGS},train.triton_gemm=false"
+AT=xla_gpu_per_fusion_autotune_cache_dir
 for a in $ARMS; do
   c="$C/jc_$a"
   case ${a%%_*} in
@@ -70,6 +77,10 @@ for a in $ARMS; do
     lowered) arm "$a" "$c" reach:hvat_sac_m4:170 PRECOMPILE=lowered ;;
     cublas0low) ARGS=$CUBLAS arm "$a" "$c" reach:hvat_sac_m4:170 PRECOMPILE=lowered \
       XLA_FLAGS=--xla_gpu_autotune_level=0 ;;
+    tuned)
+      [ -d "$C/jc_chunk/$AT" ] || { echo "tuned: no $C/jc_chunk/$AT (run chunk first)" >&2; exit 3; }
+      mkdir -p "$c" && cp -r "$C/jc_chunk/$AT" "$c/"
+      arm "$a" "$c" reach:hvat_sac_m4:170 ;;
     *) echo "unknown arm $a" >&2; exit 2 ;;
   esac
 done

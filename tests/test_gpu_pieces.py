@@ -146,3 +146,37 @@ def test_compile_ab_driver_runs_each_arm_with_its_settings(tmp_path):
         names = {m.name.lstrip("./") for m in t.getmembers() if m.isfile()}
     for a in arms:
         assert f"{a}/pieces.tgz" in names and f"{a}/card.txt" in names, (a, sorted(names))
+
+
+def test_compile_ab_tuned_arm_seeds_only_the_autotune_results(tmp_path):
+    """``tuned``: an emptied compile cache holding nothing but a copy of ``chunk``'s per-fusion
+    autotune results (jax's ``xla_gpu_per_fusion_autotune_cache_dir`` inside the cache), and
+    the results come back as ``tuned/autotune.tgz``; without a ``chunk`` cache it stops, rc 3."""
+    py = tmp_path / "py"
+    py.write_text(PY_STUB)
+    py.chmod(0o755)
+    out, ab, cache = tmp_path / "out", tmp_path / "ab", tmp_path / "cache"
+    out.mkdir()
+    env = dict(os.environ, AB_SKIP_INSTALL="1", AB_DIR=str(ab), AB_CACHE=str(cache),
+               PYTHON=str(py), OUT=str(out), PATH="/usr/bin:/bin", ARMS="tuned")
+    r = subprocess.run(["bash", "bench/gpu_compile_ab.sh"], cwd=REPO, env=env,
+                       capture_output=True, text=True)
+    assert r.returncode == 3 and "run chunk first" in r.stderr, (r.returncode, r.stderr)
+    at = "xla_gpu_per_fusion_autotune_cache_dir"
+    (cache / "jc_chunk" / at).mkdir(parents=True)
+    (cache / "jc_chunk" / at / "k.textproto").write_text("result")
+    (cache / "jc_chunk" / "jit_chunk-abc").write_text("executable")  # must not be copied
+    (cache / "jc_tuned").mkdir()
+    (cache / "jc_tuned" / "stale").write_text("from an earlier call")
+    r = subprocess.run(["bash", "bench/gpu_compile_ab.sh"], cwd=REPO, env=env,
+                       capture_output=True, text=True)
+    assert r.returncode == 0, (r.returncode, r.stderr[-500:])
+    line = (ab / "tuned" / "events.jsonl").read_text()
+    assert f"cache={cache}/jc_tuned" in line and "train.triton_gemm" not in line, line
+    assert "autotune_level" not in line and "--precompile" not in line, line
+    files = sorted(p.relative_to(cache / "jc_tuned").as_posix()
+                   for p in (cache / "jc_tuned").rglob("*") if p.is_file())
+    assert files == [f"{at}/k.textproto"], files
+    with tarfile.open(out / "ab.tgz") as t:
+        names = {m.name.lstrip("./") for m in t.getmembers() if m.isfile()}
+    assert "tuned/autotune.tgz" in names, sorted(names)
