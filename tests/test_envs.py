@@ -289,6 +289,52 @@ def test_fingertip_chains_off_centre_hinges_and_a_non_hinge_joint():
 
 
 # ---------------------------------------------------------------------- bad input
+_SETUP_ON_HOST = """
+import json, jax, numpy as np
+from mujoco import mjx
+from dexjax.config import EnvConfig
+from dexjax.envs import hand as H
+jax.config.update("jax_default_device", jax.devices()[1])  # cpu:1 plays the accelerator
+seen = []
+for name in ("put_model", "make_data"):
+    def spy(*a, _f=getattr(mjx, name), _n=name, **k):
+        seen.append([_n, str(jax.config.jax_default_device)])
+        return _f(*a, **k)
+    setattr(mjx, name, spy)
+m = H.load_model("pointer.xml", EnvConfig())
+mx, d0 = H.mjx_setup(m, "jax")
+ref_mx = mjx.put_model(m, impl="jax")
+ref = (ref_mx, mjx.make_data(ref_mx))
+leaves = jax.tree.leaves((mx, d0))
+same = jax.tree.structure((mx, d0)) == jax.tree.structure(ref) and all(
+    a.dtype == b.dtype and np.array_equal(a, b) for a, b in zip(leaves, jax.tree.leaves(ref)))
+print(json.dumps({"seen": seen[:2], "devices": sorted({str(x.devices()) for x in leaves}),
+                  "committed": any(x.committed for x in leaves), "same": bool(same)}))
+"""
+
+
+def test_mjx_setup_runs_on_the_host_and_lands_uncommitted_on_the_default_device():
+    """``hand.mjx_setup``: MJX's eager set-up ops run on the CPU backend (on a GPU each is a
+    0.1-0.2 s compile before the chunk's trace), and the model and data arrive on the default
+    device, uncommitted like ``mjx.make_data``'s own, equal to the plain set-up leaf for leaf.
+    Two host devices stand in for CPU + accelerator, in a fresh process."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = {**os.environ, "PYTHONPATH": root, "XLA_FLAGS": " ".join(
+        [os.environ.get("XLA_FLAGS", ""), "--xla_force_host_platform_device_count=2"])}
+    r = subprocess.run([sys.executable, "-c", _SETUP_ON_HOST], cwd=root, env=env,
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    got = json.loads(r.stdout.strip().splitlines()[-1])
+    assert got["seen"] == [["put_model", "cpu:0"], ["make_data", "cpu:0"]], got
+    assert got["devices"] == ["{CpuDevice(id=1)}"], got
+    assert not got["committed"] and got["same"], got
+
+
 def test_bad_input_errors():
     with pytest.raises(ValueError, match="unknown task 'juggle'.*reach.*pointer"):
         E.make("juggle")

@@ -82,12 +82,30 @@ def put_model(m: mujoco.MjModel, impl: str) -> mjx.Model:
     return mjx.put_model(m, impl=impl)
 
 
+def mjx_setup(m: mujoco.MjModel, impl: str) -> tuple[mjx.Model, mjx.Data]:
+    """``(mjx.Model, mjx.Data)`` of ``m`` on the default device, both as MJX makes them.
+
+    For ``impl="jax"`` MJX's set-up runs eagerly on the CPU backend and only the finished
+    arrays move to the default device (uncommitted, as ``mjx.make_data`` leaves them): its six
+    small eager ops (one in ``put_model``, five in ``make_data``) each compile a program,
+    ~10 ms on the CPU against 0.1-0.2 s on a GPU, and they sit on the cold start's longest
+    path, before the train chunk's trace (bench/README, session 53). On a CPU-only machine
+    this is the plain set-up plus one host copy of a few KiB."""
+    if impl != "jax":
+        mx = put_model(m, impl)
+        return mx, mjx.make_data(mx)
+    with jax.default_device(jax.devices("cpu")[0]):
+        mx = put_model(m, impl)
+        host = jax.device_get((mx, mjx.make_data(mx)))
+    return jax.device_put(host)
+
+
 class Hand:
     """Static facts about a loaded scene and the pure functions from physics to ``s``."""
 
     def __init__(self, m: mujoco.MjModel, cfg: EnvConfig):
         self.mj_model = m
-        self.mx = put_model(m, cfg.impl)
+        self.mx, self.d0 = mjx_setup(m, cfg.impl)
         self.cfg = cfg
         self.has_pointer = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "pointer") >= 0
         jid = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, j) for j in JOINTS]
@@ -112,7 +130,6 @@ class Hand:
         self.bias = f32(m.actuator_biasprm[:, :3])
         self.force_lo = f32(m.actuator_forcerange[:, 0])
         self.force_hi = f32(m.actuator_forcerange[:, 1])
-        self.d0 = mjx.make_data(self.mx)
         self.state_size = HAND_STATE_SIZE + (3 if self.has_pointer else 0)
         self.nx = m.nq + 2 * m.nv
 
