@@ -533,10 +533,14 @@ def span(event, start, end, **kw):
 
 monitoring.register_event_time_span_listener(span)
 from tests.test_train import tiny
+from dexjax import autotune
 from dexjax.train import loop
+seeded = []
+autotune.seed_for_run = lambda *a: seeded.append([list(a), len(compiles)]) or 0
 
 def stop(*a, **k):
-    print(json.dumps({"compiles": compiles, "orbax": "orbax.checkpoint" in sys.modules}))
+    print(json.dumps({"compiles": compiles, "orbax": "orbax.checkpoint" in sys.modules,
+                      "seeded": seeded}))
     sys.exit(0)
 
 loop.schedule_compiles = stop
@@ -568,6 +572,8 @@ def test_no_eager_device_op_before_the_chunk_trace_but_mjx_setup(tmp_path):
     allowed = ("put_model(", "make_data(")
     stray = [c for c in compiles if not any(a in c[1] for a in allowed)]
     assert not stray, f"eager compiles before the chunk's trace: {stray}"
+    # the shipped autotune table is offered once, before any compile (train.autotune_table)
+    assert seen["seeded"] == [[[True, "cpu"], 0]], seen["seeded"]
 
 
 def test_lowered_schedule_compiles_each_program_once_in_the_background(tmp_path, monkeypatch,

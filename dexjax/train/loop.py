@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dexjax import envs
+from dexjax import autotune, envs
 from dexjax.config import Config
 from dexjax.envs.wrappers import AutoReset
 from dexjax.train import evaluate as ev
@@ -317,6 +317,8 @@ def train(cfg: Config, resume: str | None = None) -> TrainResult:
     sharding.maybe_initialize_distributed(cfg.parallel)
     main = sharding.is_main_process()
     # --- end parallel
+    # Shipped autotune results into the compile cache before anything compiles (GPU only).
+    autotune.seed_for_run(cfg.train.autotune_table, jax.default_backend())
 
     run_dir = _make_run_dir(cfg, resume, main)
     if resume is not None:

@@ -1,0 +1,134 @@
+r"""Shipped XLA autotuning results for a user's first run on a known GPU (issue 8).
+
+On a GPU, XLA picks every gemm fusion's Triton tiling by compiling and timing candidates at
+compile time. XLA keeps each result in its per-fusion autotune cache, the folder
+``xla_gpu_per_fusion_autotune_cache_dir`` that jax puts inside its persistent compile cache:
+``<cache>/xla_gpu_per_fusion_autotune_cache_dir/<card>/<key>.pb``. ``<card>`` is a fingerprint of
+the card (compute capability, cores, clock, memory bandwidth, L2, cuDNN version) and ``<key>`` a
+hash of the fusion's canonical HLO (XLA's docs, "Persisted autotuning"). XLA still compiles every
+program from scratch. With the result on disk it looks each tiling up instead of timing the
+candidates.
+
+``dexjax/autotune_tables/*.tgz`` holds such results. ``README.md`` there says where each came
+from: the run, the card, the jaxlib. ``seed_cache()`` copies the entries the cache lacks into
+it before the first compile (``train.autotune_table``: on by default, GPU only). An entry of
+another card, another program or another XLA never matches a lookup, so those programs compile
+and autotune exactly as they would without the table. An entry never overwrites one the cache
+already has.
+
+Measured (bench/README GPU "Session 53", one H100, the ``--gpu-sized`` reach HVAT-SAC 4x run):
+- the chunk's cold XLA compile: 38.5 s -> 24.0 s;
+- the same tilings (the steady chunk 8.81 / 8.82 s, equal evaluation returns);
+- the median seed at 0.9: 60.3 s -> 46.6 s.
+
+Runs that read a table are reported as "cold compile, shipped autotune table", apart from the
+strictly cold figures.
+
+Record a table from a run's cache (on the card it is for):
+    python -m dexjax.autotune record --cache "$JAX_COMPILATION_CACHE_DIR" \
+        --out dexjax/autotune_tables/NAME.tgz
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import tarfile
+from pathlib import Path
+
+import jax
+
+TABLE_DIR = Path(__file__).resolve().parent / "autotune_tables"
+CACHE_SUBDIR = "xla_gpu_per_fusion_autotune_cache_dir"  # jax's folder inside its cache
+_ENTRY = re.compile(r"^[0-9a-f]{8,64}/[0-9a-f]{8,64}\.pb$")  # <card>/<key>.pb
+
+
+def cache_folder() -> Path | None:
+    """The autotune folder jax gives XLA, ``<jax_compilation_cache_dir>/``
+    ``xla_gpu_per_fusion_autotune_cache_dir``. None when jax keeps none: no persistent compile
+    cache, or ``jax_persistent_cache_enable_xla_caches`` leaves this cache out."""
+    cache = jax.config.jax_compilation_cache_dir
+    if not cache:
+        return None
+    enabled = jax.config.jax_persistent_cache_enable_xla_caches or ""
+    if enabled != "all" and CACHE_SUBDIR not in enabled:
+        return None
+    return Path(cache) / CACHE_SUBDIR
+
+
+def seed_cache(table_dir: Path = TABLE_DIR, folder: Path | None = None) -> int:
+    """Copies the entries of every ``table_dir/*.tgz`` that ``folder`` lacks into it.
+
+    ``folder`` defaults to ``cache_folder()``. Returns how many entries were copied: 0 without
+    a folder or a table. An existing entry is kept as it is (the cache's own results win).
+    Each copy is written to a temporary name and renamed, so a concurrent reader never sees
+    half a file. A member that is not ``<hex>/<hex>.pb``, a plain file, raises ``ValueError``
+    naming the archive and the member, before anything of that archive is written.
+    """
+    folder = cache_folder() if folder is None else Path(folder)
+    if folder is None or not Path(table_dir).is_dir():
+        return 0
+    copied = 0
+    for archive in sorted(Path(table_dir).glob("*.tgz")):
+        with tarfile.open(archive, "r:gz") as tar:
+            members = [m for m in tar.getmembers() if not m.isdir()]
+            for m in members:
+                if not (m.isfile() and _ENTRY.match(m.name)):
+                    raise ValueError(f"autotune table {archive}: member {m.name!r} is not a "
+                                     f"<card>/<key>.pb file")
+            for m in members:
+                dst = folder / m.name
+                if dst.exists():
+                    continue
+                dst.parent.mkdir(parents=True, exist_ok=True)
+                tmp = dst.with_name(f".{dst.name}.{os.getpid()}.tmp")
+                tmp.write_bytes(tar.extractfile(m).read())
+                os.replace(tmp, dst)
+                copied += 1
+    return copied
+
+
+def seed_for_run(enabled: bool, backend: str) -> int:
+    """``seed_cache()`` when ``train.autotune_table`` is on and the backend is a GPU; 0
+    otherwise (the CPU has no autotuning to skip)."""
+    return seed_cache() if enabled and backend == "gpu" else 0
+
+
+def record(cache: Path, out: Path) -> int:
+    """Packs ``cache``'s autotune results (``<cache>/xla_gpu_per_fusion_autotune_cache_dir``)
+    into the table ``out`` (tar.gz, ``<card>/<key>.pb`` members, sorted, no owners or
+    times); returns the number of entries. Raises ``FileNotFoundError`` when it has none."""
+    folder = Path(cache) / CACHE_SUBDIR
+    entries = sorted(p.relative_to(folder).as_posix() for p in folder.glob("*/*.pb")
+                     if p.is_file()) if folder.is_dir() else []
+    entries = [e for e in entries if _ENTRY.match(e)]
+    if not entries:
+        raise FileNotFoundError(f"no autotune results under {folder} (run a GPU program "
+                                f"with that compile cache first)")
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
+    with tarfile.open(out, "w:gz") as tar:
+        for e in entries:
+            info = tar.gettarinfo(str(folder / e), arcname=e)
+            info.uid = info.gid = 0
+            info.uname = info.gname = ""
+            info.mtime = 0
+            with open(folder / e, "rb") as f:
+                tar.addfile(info, f)
+    return len(entries)
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(prog="python -m dexjax.autotune", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="cmd", required=True)
+    r = sub.add_parser("record", help="pack a compile cache's autotune results as a table")
+    r.add_argument("--cache", required=True, help="the run's JAX compilation cache folder")
+    r.add_argument("--out", required=True, help="the table to write (.tgz)")
+    args = p.parse_args(argv)
+    n = record(Path(args.cache), Path(args.out))
+    print(f"{args.out}: {n} autotune results")
+
+
+if __name__ == "__main__":
+    main()

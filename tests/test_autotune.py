@@ -1,0 +1,123 @@
+"""``dexjax.autotune``: the shipped XLA autotune tables and their copy into the compile cache."""
+
+from __future__ import annotations
+
+import io
+import tarfile
+from pathlib import Path
+
+import jax
+import pytest
+
+from dexjax import autotune
+
+CARD = "699b92c0fb30cb16"
+
+
+def _table(path: Path, entries: dict[str, bytes]) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with tarfile.open(path, "w:gz") as tar:
+        for name, data in entries.items():
+            info = tarfile.TarInfo(name)
+            info.size = len(data)
+            tar.addfile(info, io.BytesIO(data))
+    return path
+
+
+def test_seed_copies_missing_entries_and_keeps_the_caches_own(tmp_path):
+    """Every entry the folder lacks is copied byte for byte; an entry already there (the
+    cache's own result) is left as it is; a second seeding copies nothing."""
+    tables = tmp_path / "tables"
+    _table(tables / "a.tgz", {f"{CARD}/{'1' * 32}.pb": b"one", f"{CARD}/{'2' * 32}.pb": b"two"})
+    _table(tables / "b.tgz", {f"{'f' * 16}/{'3' * 32}.pb": b"other card"})
+    folder = tmp_path / "cache" / autotune.CACHE_SUBDIR
+    (folder / CARD).mkdir(parents=True)
+    (folder / CARD / f"{'2' * 32}.pb").write_bytes(b"the cache's own")
+    assert autotune.seed_cache(tables, folder) == 2
+    assert (folder / CARD / f"{'1' * 32}.pb").read_bytes() == b"one"
+    assert (folder / CARD / f"{'2' * 32}.pb").read_bytes() == b"the cache's own"
+    assert (folder / ("f" * 16) / f"{'3' * 32}.pb").read_bytes() == b"other card"
+    assert autotune.seed_cache(tables, folder) == 0
+    assert not list(folder.rglob("*.tmp")), list(folder.rglob("*"))
+
+
+@pytest.mark.parametrize("name", ["../evil.pb", f"/{CARD}/{'1' * 32}.pb", f"{CARD}/notes.txt",
+                                  f"{CARD}/sub/{'1' * 32}.pb"])
+def test_seed_rejects_a_member_that_is_not_an_entry_before_writing(tmp_path, name):
+    """A member outside ``<hex>/<hex>.pb`` (a path out of the folder, an absolute path, another
+    file) stops the copy with an error naming it, and nothing of that archive is written."""
+    tables = _table(tmp_path / "t" / "bad.tgz",
+                    {f"{CARD}/{'1' * 32}.pb": b"fine", name: b"x"}).parent
+    folder = tmp_path / "cache"
+    with pytest.raises(ValueError, match="is not a <card>/<key>.pb file"):
+        autotune.seed_cache(tables, folder)
+    assert not folder.exists() or not any(folder.rglob("*")), list(folder.rglob("*"))
+
+
+def test_no_folder_no_table_no_gpu_copies_nothing(tmp_path, monkeypatch):
+    """No persistent cache, an empty table folder, ``train.autotune_table=False`` or the CPU
+    backend: nothing is copied and no folder is made."""
+    old = jax.config.jax_compilation_cache_dir
+    try:
+        jax.config.update("jax_compilation_cache_dir", None)
+        assert autotune.cache_folder() is None
+        assert autotune.seed_cache() == 0
+    finally:
+        jax.config.update("jax_compilation_cache_dir", old)
+    assert autotune.seed_cache(tmp_path / "none", tmp_path / "f") == 0
+    assert not (tmp_path / "f").exists()
+    calls = []
+    monkeypatch.setattr(autotune, "seed_cache", lambda: calls.append(1) or 7)
+    assert autotune.seed_for_run(True, "cpu") == 0
+    assert autotune.seed_for_run(False, "gpu") == 0
+    assert autotune.seed_for_run(True, "gpu") == 7 and calls == [1]
+
+
+def test_cache_folder_follows_jax_settings(tmp_path):
+    """The folder is where jax points XLA: ``<cache>/xla_gpu_per_fusion_autotune_cache_dir``,
+    and None when ``jax_persistent_cache_enable_xla_caches`` leaves that cache out."""
+    old = (jax.config.jax_compilation_cache_dir, jax.config.jax_persistent_cache_enable_xla_caches)
+    try:
+        jax.config.update("jax_compilation_cache_dir", str(tmp_path))
+        jax.config.update("jax_persistent_cache_enable_xla_caches",
+                          "xla_gpu_per_fusion_autotune_cache_dir")
+        assert autotune.cache_folder() == tmp_path / autotune.CACHE_SUBDIR
+        jax.config.update("jax_persistent_cache_enable_xla_caches", "all")
+        assert autotune.cache_folder() == tmp_path / autotune.CACHE_SUBDIR
+        jax.config.update("jax_persistent_cache_enable_xla_caches", "xla_gpu_kernel_cache_file")
+        assert autotune.cache_folder() is None
+    finally:
+        jax.config.update("jax_compilation_cache_dir", old[0])
+        jax.config.update("jax_persistent_cache_enable_xla_caches", old[1])
+
+
+def test_record_then_seed_round_trips(tmp_path):
+    """``record`` packs a cache's results (and only ``<card>/<key>.pb`` files) into a table
+    that ``seed_cache`` restores byte for byte; an empty cache is an error that says so."""
+    src = tmp_path / "cache" / autotune.CACHE_SUBDIR / CARD
+    src.mkdir(parents=True)
+    for i in range(3):
+        (src / f"{i:032x}.pb").write_bytes(bytes([i]) * (10 + i))
+    (src / "stray.txt").write_text("not an entry")
+    (src / "not-a-key.pb").write_text("not an entry either")
+    out = tmp_path / "tables" / "t.tgz"
+    assert autotune.record(tmp_path / "cache", out) == 3
+    folder = tmp_path / "seeded"
+    assert autotune.seed_cache(out.parent, folder) == 3
+    for i in range(3):
+        assert (folder / CARD / f"{i:032x}.pb").read_bytes() == bytes([i]) * (10 + i)
+    assert sorted(p.name for p in (folder / CARD).iterdir()) == [f"{i:032x}.pb" for i in range(3)]
+    with pytest.raises(FileNotFoundError, match="no autotune results"):
+        autotune.record(tmp_path / "empty", tmp_path / "x.tgz")
+
+
+def test_the_shipped_table_is_valid_and_documented():
+    """The package's table(s): one card folder each, only entries, the count the README's
+    row states (the H100 table of session 53: 839)."""
+    tables = sorted(autotune.TABLE_DIR.glob("*.tgz"))
+    assert [t.name for t in tables] == ["NVIDIA_H100_80GB_HBM3-jaxlib0.11.2.tgz"], tables
+    with tarfile.open(tables[0]) as tar:
+        names = [m.name for m in tar.getmembers() if m.isfile()]
+    assert len(names) == 839 and {n.split("/")[0] for n in names} == {CARD}, names[:3]
+    readme = (autotune.TABLE_DIR / "README.md").read_text()
+    assert tables[0].name in readme and CARD in readme and "| 839 |" in readme
