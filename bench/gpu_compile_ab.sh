@@ -29,7 +29,11 @@
 #           autotuning results that an earlier `chunk` arm of this host left in
 #           $C/jc_chunk/xla_gpu_per_fusion_autotune_cache_dir (session 53: a shipped
 #           autotune table, the compile itself still cold); stops with rc 3 without them
-# Each arm's autotune results (if any) come back as <arm>/autotune.tgz.
+#   table   "chunk" with train.autotune_table on (the library default since session 53): the
+#           run copies dexjax/autotune_tables' shipped results into its emptied cache itself
+# Each arm's autotune results (if any) come back as <arm>/autotune.tgz. Every arm but `table`
+# runs with train.autotune_table=false, i.e. strictly cold (`sac`'s plain SAC excepted: the
+# override rides on the hvat_sac_m4 variant).
 # An arm NAME_TAG (e.g. chunk_2) repeats arm NAME under its own folder and cache.
 # Everything comes back as $OUT/ab.tgz (re-packed after every arm, so an arm cut by the call's
 # limit loses only itself). Read: tar xzf ab.tgz; each arm's pieces.tgz into a study folder and
@@ -44,7 +48,9 @@ C=${AB_CACHE:-/tmp}
 ARMS=${ARMS:-chunk all serial at0}
 for a in $ARMS; do case $a in warm*) ;; *) rm -rf "$C/jc_$a" "$R/$a" ;; esac; done
 mkdir -p "$R"
-ARGS="--gpu-sized --seeds 5 --seed 0 --env-steps 16000 --variant hvat_sac_m4=hvat_sac:train.model_updates_per_round=200"
+# Every arm but `table` is strictly cold: train.autotune_table=false (session 53's shipped table off)
+TABLE_ARGS="--gpu-sized --seeds 5 --seed 0 --env-steps 16000 --variant hvat_sac_m4=hvat_sac:train.model_updates_per_round=200"
+ARGS="${TABLE_ARGS},train.autotune_table=false"
 arm() {  # tag cache spec [VAR=value ...]
   local tag=$1 cache=$2 spec=$3
   shift 3
@@ -77,6 +83,7 @@ for a in $ARMS; do
     lowered) arm "$a" "$c" reach:hvat_sac_m4:170 PRECOMPILE=lowered ;;
     cublas0low) ARGS=$CUBLAS arm "$a" "$c" reach:hvat_sac_m4:170 PRECOMPILE=lowered \
       XLA_FLAGS=--xla_gpu_autotune_level=0 ;;
+    table) ARGS=$TABLE_ARGS arm "$a" "$c" reach:hvat_sac_m4:170 ;;
     tuned)
       [ -d "$C/jc_chunk/$AT" ] || { echo "tuned: no $C/jc_chunk/$AT (run chunk first)" >&2; exit 3; }
       mkdir -p "$c" && cp -r "$C/jc_chunk/$AT" "$c/"

@@ -105,13 +105,13 @@ def test_compile_ab_driver_runs_each_arm_with_its_settings(tmp_path):
     env = dict(os.environ, AB_SKIP_INSTALL="1", AB_DIR=str(ab), AB_CACHE=str(cache),
                PYTHON=str(py), OUT=str(out), PATH="/usr/bin:/bin",
                ARMS="chunk all serial at0 warm sac at1 notriton llvmpar llvm16 cublas chunk_2 "
-                    "cublas0 lowered cublas0low bogus")
+                    "cublas0 lowered cublas0low table bogus")
     r = subprocess.run(["bash", "bench/gpu_compile_ab.sh"], cwd=REPO, env=env,
                        capture_output=True, text=True)
     assert r.returncode == 2, (r.returncode, r.stderr[-500:])
     assert "unknown arm bogus" in r.stderr, r.stderr[-500:]
     arms = ("chunk", "all", "serial", "at0", "warm", "sac", "at1", "notriton", "llvmpar",
-            "llvm16", "cublas", "chunk_2", "cublas0", "lowered", "cublas0low")
+            "llvm16", "cublas", "chunk_2", "cublas0", "lowered", "cublas0low", "table")
     lines = {a: (ab / a / "events.jsonl").read_text() for a in arms}
     assert "--precompile all" in lines["all"], lines["all"]
     assert "--serial" in lines["serial"] and "serial=1" in lines["serial"], lines["serial"]
@@ -124,8 +124,8 @@ def test_compile_ab_driver_runs_each_arm_with_its_settings(tmp_path):
     assert f"xla={par} cache=" in lines["llvmpar"], lines["llvmpar"]
     assert f"xla={par} --xla_gpu_force_compilation_parallelism=16" in lines["llvm16"], \
         lines["llvm16"]
-    assert "train.model_updates_per_round=200,train.triton_gemm=false" in lines["cublas"], \
-        lines["cublas"]
+    assert ("train.model_updates_per_round=200,train.autotune_table=false,"
+            "train.triton_gemm=false") in lines["cublas"], lines["cublas"]
     assert "xla_gpu_enable_triton_gemm" not in lines["cublas"], lines["cublas"]  # no XLA_FLAGS
     assert "train.triton_gemm=false" in lines["cublas0"], lines["cublas0"]
     assert "xla=--xla_gpu_autotune_level=0 cache=" in lines["cublas0"], lines["cublas0"]
@@ -133,13 +133,17 @@ def test_compile_ab_driver_runs_each_arm_with_its_settings(tmp_path):
     assert "--precompile lowered" in lines["cublas0low"], lines["cublas0low"]
     assert "train.triton_gemm=false" in lines["cublas0low"], lines["cublas0low"]
     assert "xla=--xla_gpu_autotune_level=0 cache=" in lines["cublas0low"], lines["cublas0low"]
+    # strictly cold but `table` (the shipped autotune table on, the library default)
+    assert "autotune_table" not in lines["table"], lines["table"]
     for a in arms:
+        if a not in ("table", "sac"):
+            assert "train.autotune_table=false" in lines[a], (a, lines[a])
         if a not in ("lowered", "cublas0low"):
             assert "--precompile lowered" not in lines[a], (a, lines[a])
         if not a.startswith("cublas"):
             assert "train.triton_gemm" not in lines[a], (a, lines[a])
     for a in ("chunk", "all", "serial", "at0", "sac", "at1", "notriton", "llvmpar", "llvm16",
-              "cublas", "chunk_2", "cublas0", "lowered", "cublas0low"):
+              "cublas", "chunk_2", "cublas0", "lowered", "cublas0low", "table"):
         assert f"cache={cache}/jc_{a}" in lines[a], (a, lines[a])
         assert "--env-steps 16000" in lines[a], (a, lines[a])
     with tarfile.open(out / "ab.tgz") as t:
