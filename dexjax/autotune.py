@@ -35,6 +35,7 @@ import argparse
 import os
 import re
 import tarfile
+import warnings
 from pathlib import Path
 
 import jax
@@ -47,9 +48,10 @@ _ENTRY = re.compile(r"^[0-9a-f]{8,64}/[0-9a-f]{8,64}\.pb$")  # <card>/<key>.pb
 def cache_folder() -> Path | None:
     """The autotune folder jax gives XLA, ``<jax_compilation_cache_dir>/``
     ``xla_gpu_per_fusion_autotune_cache_dir``. None when jax keeps none: no persistent compile
-    cache, or ``jax_persistent_cache_enable_xla_caches`` leaves this cache out."""
+    cache (or ``jax_enable_compilation_cache`` off), or ``jax_persistent_cache_enable_xla_caches``
+    leaves this cache out."""
     cache = jax.config.jax_compilation_cache_dir
-    if not cache:
+    if not cache or not jax.config.jax_enable_compilation_cache:
         return None
     enabled = jax.config.jax_persistent_cache_enable_xla_caches or ""
     if enabled != "all" and CACHE_SUBDIR not in enabled:
@@ -91,8 +93,16 @@ def seed_cache(table_dir: Path = TABLE_DIR, folder: Path | None = None) -> int:
 
 def seed_for_run(enabled: bool, backend: str) -> int:
     """``seed_cache()`` when ``train.autotune_table`` is on and the backend is a GPU; 0
-    otherwise (the CPU has no autotuning to skip)."""
-    return seed_cache() if enabled and backend == "gpu" else 0
+    otherwise (the CPU has no autotuning to skip). The table only saves compile time, so a
+    cache it cannot write to (``OSError``) is a warning, not the end of the run."""
+    if not (enabled and backend == "gpu"):
+        return 0
+    try:
+        return seed_cache()
+    except OSError as e:
+        warnings.warn(f"dexjax: the shipped autotune table was not copied into the compile "
+                      f"cache ({e}); this run's GPU compiles autotune as usual", stacklevel=2)
+        return 0
 
 
 def record(cache: Path, out: Path) -> int:

@@ -121,3 +121,27 @@ def test_the_shipped_table_is_valid_and_documented():
     assert len(names) == 839 and {n.split("/")[0] for n in names} == {CARD}, names[:3]
     readme = (autotune.TABLE_DIR / "README.md").read_text()
     assert tables[0].name in readme and CARD in readme and "| 839 |" in readme
+
+
+def test_an_unwritable_cache_is_a_warning_not_an_error(tmp_path, monkeypatch):
+    """The table only saves compile time: a cache folder that cannot be written warns and the
+    run goes on (``seed_for_run`` returns 0)."""
+    blocker = tmp_path / "file"
+    blocker.write_text("a file where the cache folder should be")
+    monkeypatch.setattr(autotune, "cache_folder", lambda: blocker / autotune.CACHE_SUBDIR)
+    with pytest.warns(UserWarning, match="autotune table was not copied"):
+        assert autotune.seed_for_run(True, "gpu") == 0
+    assert blocker.read_text().startswith("a file")
+
+
+def test_a_disabled_compile_cache_has_no_autotune_folder(tmp_path):
+    """``jax_enable_compilation_cache=False``: jax gives XLA no autotune folder, so none is
+    seeded even with a cache folder set."""
+    old = (jax.config.jax_compilation_cache_dir, jax.config.jax_enable_compilation_cache)
+    try:
+        jax.config.update("jax_compilation_cache_dir", str(tmp_path))
+        jax.config.update("jax_enable_compilation_cache", False)
+        assert autotune.cache_folder() is None
+    finally:
+        jax.config.update("jax_compilation_cache_dir", old[0])
+        jax.config.update("jax_enable_compilation_cache", old[1])
