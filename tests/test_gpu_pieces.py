@@ -93,19 +93,25 @@ echo "args=$* serial=${SERIAL:-} xla=${XLA_FLAGS:-} cache=$JAX_COMPILATION_CACHE
 """
 
 
-def test_compile_ab_driver_runs_each_arm_with_its_settings(tmp_path):
-    """``bench/gpu_compile_ab.sh``: every arm is one gpu_pieces.sh piece through the compile-
-    events wrapper with its own schedule / XLA flag / compile cache (``warm`` reuses
-    ``chunk``'s), all packed into one ``ab.tgz``; an unknown arm stops it with rc 2."""
+def _ab_env(tmp_path, arms: str):
+    """``bench/gpu_compile_ab.sh``'s environment with the stub python: ``(env, out, ab, cache)``."""
     py = tmp_path / "py"
     py.write_text(PY_STUB)
     py.chmod(0o755)
     out, ab, cache = tmp_path / "out", tmp_path / "ab", tmp_path / "cache"
     out.mkdir()
     env = dict(os.environ, AB_SKIP_INSTALL="1", AB_DIR=str(ab), AB_CACHE=str(cache),
-               PYTHON=str(py), OUT=str(out), PATH="/usr/bin:/bin",
-               ARMS="chunk all serial at0 warm sac at1 notriton llvmpar llvm16 cublas chunk_2 "
-                    "cublas0 lowered cublas0low table bogus")
+               PYTHON=str(py), OUT=str(out), PATH="/usr/bin:/bin", ARMS=arms)
+    return env, out, ab, cache
+
+
+def test_compile_ab_driver_runs_each_arm_with_its_settings(tmp_path):
+    """``bench/gpu_compile_ab.sh``: every arm is one gpu_pieces.sh piece through the compile-
+    events wrapper with its own schedule / XLA flag / compile cache (``warm`` reuses
+    ``chunk``'s), all packed into one ``ab.tgz``; an unknown arm stops it with rc 2."""
+    env, out, ab, cache = _ab_env(
+        tmp_path, "chunk all serial at0 warm sac at1 notriton llvmpar llvm16 cublas chunk_2 "
+                  "cublas0 lowered cublas0low table bogus")
     r = subprocess.run(["bash", "bench/gpu_compile_ab.sh"], cwd=REPO, env=env,
                        capture_output=True, text=True)
     assert r.returncode == 2, (r.returncode, r.stderr[-500:])
@@ -156,13 +162,7 @@ def test_compile_ab_tuned_arm_seeds_only_the_autotune_results(tmp_path):
     """``tuned``: an emptied compile cache holding nothing but a copy of ``chunk``'s per-fusion
     autotune results (jax's ``xla_gpu_per_fusion_autotune_cache_dir`` inside the cache), and
     the results come back as ``tuned/autotune.tgz``; without a ``chunk`` cache it stops, rc 3."""
-    py = tmp_path / "py"
-    py.write_text(PY_STUB)
-    py.chmod(0o755)
-    out, ab, cache = tmp_path / "out", tmp_path / "ab", tmp_path / "cache"
-    out.mkdir()
-    env = dict(os.environ, AB_SKIP_INSTALL="1", AB_DIR=str(ab), AB_CACHE=str(cache),
-               PYTHON=str(py), OUT=str(out), PATH="/usr/bin:/bin", ARMS="tuned")
+    env, out, ab, cache = _ab_env(tmp_path, "tuned")
     r = subprocess.run(["bash", "bench/gpu_compile_ab.sh"], cwd=REPO, env=env,
                        capture_output=True, text=True)
     assert r.returncode == 3 and "run chunk first" in r.stderr, (r.returncode, r.stderr)
