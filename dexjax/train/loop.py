@@ -310,6 +310,7 @@ def train(cfg: Config, resume: str | None = None) -> TrainResult:
     if cfg.train.agent == "ppo":
         from dexjax.train.onpolicy import train_from_config
 
+        autotune.seed_for_run(cfg.train.autotune_table, jax.default_backend())
         return train_from_config(cfg)
     from dexjax.logging import RunLogger, plot_learning_curve, read_jsonl
 
