@@ -29,6 +29,9 @@
 #           autotuning results that an earlier `chunk` arm of this host left in
 #           $C/jc_chunk/xla_gpu_per_fusion_autotune_cache_dir (session 53: a shipped
 #           autotune table, the compile itself still cold); stops with rc 3 without them
+#   nofa    "chunk" with XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false (session
+#           53: 759 of chunk's 839 autotune results were that autotuner's native-vs-Triton
+#           emitter choice for non-gemm fusions, 715 of them "native"), emptied cache
 #   table   "chunk" with train.autotune_table on (the library default since session 53): the
 #           run copies dexjax/autotune_tables' shipped results into its emptied cache itself
 # Each arm's autotune results (if any) come back as <arm>/autotune.tgz. Every arm but `table`
@@ -84,6 +87,8 @@ for a in $ARMS; do
     cublas0low) ARGS=$CUBLAS arm "$a" "$c" reach:hvat_sac_m4:170 PRECOMPILE=lowered \
       XLA_FLAGS=--xla_gpu_autotune_level=0 ;;
     table) ARGS=$TABLE_ARGS arm "$a" "$c" reach:hvat_sac_m4:170 ;;
+    nofa) arm "$a" "$c" reach:hvat_sac_m4:170 \
+      XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false ;;
     tuned)
       [ -d "$C/jc_chunk/$AT" ] || { echo "tuned: no $C/jc_chunk/$AT (run chunk first)" >&2; exit 3; }
       mkdir -p "$c" && cp -r "$C/jc_chunk/$AT" "$c/"

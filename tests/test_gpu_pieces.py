@@ -111,13 +111,13 @@ def test_compile_ab_driver_runs_each_arm_with_its_settings(tmp_path):
     ``chunk``'s), all packed into one ``ab.tgz``; an unknown arm stops it with rc 2."""
     env, out, ab, cache = _ab_env(
         tmp_path, "chunk all serial at0 warm sac at1 notriton llvmpar llvm16 cublas chunk_2 "
-                  "cublas0 lowered cublas0low table bogus")
+                  "cublas0 lowered cublas0low table nofa bogus")
     r = subprocess.run(["bash", "bench/gpu_compile_ab.sh"], cwd=REPO, env=env,
                        capture_output=True, text=True)
     assert r.returncode == 2, (r.returncode, r.stderr[-500:])
     assert "unknown arm bogus" in r.stderr, r.stderr[-500:]
     arms = ("chunk", "all", "serial", "at0", "warm", "sac", "at1", "notriton", "llvmpar",
-            "llvm16", "cublas", "chunk_2", "cublas0", "lowered", "cublas0low", "table")
+            "llvm16", "cublas", "chunk_2", "cublas0", "lowered", "cublas0low", "table", "nofa")
     lines = {a: (ab / a / "events.jsonl").read_text() for a in arms}
     assert "--precompile all" in lines["all"], lines["all"]
     assert "--serial" in lines["serial"] and "serial=1" in lines["serial"], lines["serial"]
@@ -139,6 +139,8 @@ def test_compile_ab_driver_runs_each_arm_with_its_settings(tmp_path):
     assert "--precompile lowered" in lines["cublas0low"], lines["cublas0low"]
     assert "train.triton_gemm=false" in lines["cublas0low"], lines["cublas0low"]
     assert "xla=--xla_gpu_autotune_level=0 cache=" in lines["cublas0low"], lines["cublas0low"]
+    assert "xla=--xla_gpu_experimental_enable_fusion_autotuner=false cache=" in lines["nofa"], \
+        lines["nofa"]
     # strictly cold but `table` (the shipped autotune table on, the library default)
     assert "autotune_table" not in lines["table"], lines["table"]
     for a in arms:
@@ -149,7 +151,7 @@ def test_compile_ab_driver_runs_each_arm_with_its_settings(tmp_path):
         if not a.startswith("cublas"):
             assert "train.triton_gemm" not in lines[a], (a, lines[a])
     for a in ("chunk", "all", "serial", "at0", "sac", "at1", "notriton", "llvmpar", "llvm16",
-              "cublas", "chunk_2", "cublas0", "lowered", "cublas0low", "table"):
+              "cublas", "chunk_2", "cublas0", "lowered", "cublas0low", "table", "nofa"):
         assert f"cache={cache}/jc_{a}" in lines[a], (a, lines[a])
         assert "--env-steps 16000" in lines[a], (a, lines[a])
     with tarfile.open(out / "ab.tgz") as t:
