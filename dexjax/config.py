@@ -433,9 +433,9 @@ class TrainConfig:
     (``dexjax/autotune_tables``) that the persistent compile cache lacks into it
     (``dexjax.autotune``): a program and card they were recorded for compiles without timing
     its gemm tilings and fusion emitters, anything else autotunes as usual. Needs a
-    persistent compile cache (``make`` sets one). Measured (session 53, H100, reach HVAT-SAC 4x at ``--gpu-sized``): the
-    chunk's cold compile 38.5 -> 24.0 s with the same tilings, 0.9 reached 60.3 -> 46.6 s. No
-    effect on the CPU."""
+    persistent compile cache (``make`` sets one). Measured (session 53, H100, reach HVAT-SAC
+    4x at ``--gpu-sized``): the chunk's cold compile 38.5 -> 24.0 s with the same tilings,
+    0.9 reached 60.3 -> 46.6 s. No effect on the CPU."""
 
 
 @dataclasses.dataclass(frozen=True)
