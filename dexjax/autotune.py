@@ -19,7 +19,10 @@ already has.
 Measured (bench/README GPU "Session 53", one H100, the ``--gpu-sized`` reach HVAT-SAC 4x run):
 - the chunk's cold XLA compile: 38.5 s -> 24.0 s;
 - the same tilings (the steady chunk 8.81 / 8.82 s, equal evaluation returns);
-- the median seed at 0.9: 60.3 s -> 46.6 s.
+- the median seed at 0.9: 60.3 s -> 46.6 s;
+and through ``dexjax.train``'s own copy on a slower-compiling H100 host (session 54): the
+chunk's compile 56.4-62.8 s -> 31.4-33.0 s, 0.9 at 82.4-90.0 s -> 56.9-60.8 s, every entry
+matched and both runs repeated session 53's returns exactly.
 
 Runs that read a table are reported as "cold compile, shipped autotune table", apart from the
 strictly cold figures.

@@ -435,7 +435,8 @@ class TrainConfig:
     its gemm tilings and fusion emitters, anything else autotunes as usual. Needs a
     persistent compile cache (``make`` sets one). Measured (session 53, H100, reach HVAT-SAC
     4x at ``--gpu-sized``): the chunk's cold compile 38.5 -> 24.0 s with the same tilings,
-    0.9 reached 60.3 -> 46.6 s. No effect on the CPU."""
+    0.9 reached 60.3 -> 46.6 s; session 54, another H100 host, this switch's own copy: 56.4-62.8
+    -> 31.4-33.0 s, 82.4-90.0 -> 56.9-60.8 s. No effect on the CPU."""
 
 
 @dataclasses.dataclass(frozen=True)
