@@ -27,6 +27,9 @@ matched and both runs repeated session 53's returns exactly.
 Runs that read a table are reported as "cold compile, shipped autotune table", apart from the
 strictly cold figures.
 
+See how many results of a run's cache the tables hold (the rest the runs autotuned themselves):
+    python -m dexjax.autotune check --cache "$JAX_COMPILATION_CACHE_DIR"
+
 Record a table from a run's cache (on the card it is for):
     python -m dexjax.autotune record --cache "$JAX_COMPILATION_CACHE_DIR" \
         --out dexjax/autotune_tables/NAME.tgz
@@ -131,6 +134,33 @@ def record(cache: Path, out: Path) -> int:
     return len(entries)
 
 
+def check(cache: Path, table_dir: Path = TABLE_DIR) -> dict[str, dict[str, int]]:
+    """How much of ``cache``'s autotune results the shipped tables cover, after a run.
+
+    Returns, for each card folder ``<card>`` of ``<cache>/xla_gpu_per_fusion_autotune_cache_dir``,
+    ``{"entries": n, "from_tables": k, "own": n - k}``: ``from_tables`` counts the entries
+    whose ``<card>/<key>.pb`` name is in one of ``table_dir/*.tgz`` (with
+    ``train.autotune_table`` on, the ones the table supplied; XLA does not retune an entry it
+    finds), ``own`` the ones no table holds, which the cache's runs autotuned themselves
+    (programs or cards no table covers; ``record`` packs them into a new table). Empty when
+    the cache holds no results.
+    """
+    folder = Path(cache) / CACHE_SUBDIR
+    shipped: set[str] = set()
+    for archive in sorted(Path(table_dir).glob("*.tgz")):
+        with tarfile.open(archive, "r:gz") as tar:
+            shipped.update(m.name for m in tar.getmembers() if _ENTRY.match(m.name))
+    report: dict[str, dict[str, int]] = {}
+    for p in sorted(folder.glob("*/*.pb")) if folder.is_dir() else []:
+        name = p.relative_to(folder).as_posix()
+        if not _ENTRY.match(name):
+            continue
+        row = report.setdefault(p.parent.name, {"entries": 0, "from_tables": 0, "own": 0})
+        row["entries"] += 1
+        row["from_tables" if name in shipped else "own"] += 1
+    return report
+
+
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(prog="python -m dexjax.autotune", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -138,9 +168,23 @@ def main(argv: list[str] | None = None) -> None:
     r = sub.add_parser("record", help="pack a compile cache's autotune results as a table")
     r.add_argument("--cache", required=True, help="the run's JAX compilation cache folder")
     r.add_argument("--out", required=True, help="the table to write (.tgz)")
+    c = sub.add_parser("check", help="after a run: how many of a compile cache's autotune "
+                       "results dexjax's tables hold, and how many the runs made themselves")
+    c.add_argument("--cache", required=True, help="the run's JAX compilation cache folder")
     args = p.parse_args(argv)
-    n = record(Path(args.cache), Path(args.out))
-    print(f"{args.out}: {n} autotune results")
+    if args.cmd == "record":
+        n = record(Path(args.cache), Path(args.out))
+        print(f"{args.out}: {n} autotune results")
+        return
+    report = check(Path(args.cache))
+    if not report:
+        print(f"{args.cache}: no autotune results (no GPU compile with this cache yet)")
+    for card, row in report.items():
+        print(f"{card}: {row['entries']} results, {row['from_tables']} in dexjax's tables, "
+              f"{row['own']} in none (autotuned by this cache's runs)")
+    if any(row["own"] for row in report.values()):
+        print("record them for the next cold start: python -m dexjax.autotune record "
+              f"--cache {args.cache} --out T.tgz")
 
 
 if __name__ == "__main__":

@@ -111,6 +111,42 @@ def test_record_then_seed_round_trips(tmp_path):
         autotune.record(tmp_path / "empty", tmp_path / "x.tgz")
 
 
+def test_check_splits_a_runs_results_into_the_tables_and_its_own(tmp_path, capsys):
+    """``check`` counts, per card folder, the entries a table supplied and the ones the run
+    autotuned itself (names only: contents may differ); stray files are not entries. The CLI
+    prints one line a card and the ``record`` command when a run made results of its own."""
+    tables = tmp_path / "tables"
+    _table(tables / "a.tgz", {f"{CARD}/{'1' * 32}.pb": b"one", f"{CARD}/{'2' * 32}.pb": b"two"})
+    cache = tmp_path / "cache"
+    folder = cache / autotune.CACHE_SUBDIR
+    assert autotune.check(cache, tables) == {}
+    assert autotune.seed_cache(tables, folder) == 2
+    assert autotune.check(cache, tables) == {CARD: {"entries": 2, "from_tables": 2, "own": 0}}
+    (folder / CARD / f"{'3' * 32}.pb").write_bytes(b"autotuned by the run")
+    (folder / CARD / f"{'2' * 32}.pb").write_bytes(b"re-tuned: the name is still the table's")
+    (folder / ("e" * 16)).mkdir()
+    (folder / ("e" * 16) / f"{'4' * 32}.pb").write_bytes(b"another card")
+    (folder / CARD / "stray.txt").write_text("not an entry")
+    assert autotune.check(cache, tables) == {
+        CARD: {"entries": 3, "from_tables": 2, "own": 1},
+        "e" * 16: {"entries": 1, "from_tables": 0, "own": 1}}
+    autotune.main(["check", "--cache", str(cache)])  # the shipped tables: none of these names
+    out = capsys.readouterr().out
+    assert f"{CARD}: 3 results, 0 in dexjax's tables, 3 in none" in out, out
+    assert "python -m dexjax.autotune record" in out, out
+    autotune.main(["check", "--cache", str(tmp_path / "empty")])
+    assert "no autotune results" in capsys.readouterr().out
+
+
+def test_check_counts_the_whole_shipped_table_as_supplied(tmp_path):
+    """Oracle on the real table: a cache seeded from ``dexjax/autotune_tables`` alone (as a
+    run whose every program the table covers leaves it) has every entry from the tables."""
+    n = autotune.seed_cache(autotune.TABLE_DIR, tmp_path / "c" / autotune.CACHE_SUBDIR)
+    report = autotune.check(tmp_path / "c")
+    assert n > 0 and sum(r["entries"] for r in report.values()) == n, (n, report)
+    assert all(r["own"] == 0 and r["from_tables"] == r["entries"] for r in report.values())
+
+
 def test_the_shipped_table_is_valid_and_documented():
     """The package's table(s): one card folder each, only entries, the count the README's
     row states (the H100 table of session 53: 839)."""
