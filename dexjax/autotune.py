@@ -111,14 +111,20 @@ def seed_for_run(enabled: bool, backend: str) -> int:
         return 0
 
 
+def _cache_entries(folder: Path) -> list[str]:
+    """The ``<card>/<key>.pb`` results under an autotune folder, sorted (plain files only)."""
+    if not folder.is_dir():
+        return []
+    return [e for e in sorted(p.relative_to(folder).as_posix() for p in folder.glob("*/*.pb")
+                              if p.is_file()) if _ENTRY.match(e)]
+
+
 def record(cache: Path, out: Path) -> int:
     """Packs ``cache``'s autotune results (``<cache>/xla_gpu_per_fusion_autotune_cache_dir``)
     into the table ``out`` (tar.gz, ``<card>/<key>.pb`` members, sorted, no owners or
     times); returns the number of entries. Raises ``FileNotFoundError`` when it has none."""
     folder = Path(cache) / CACHE_SUBDIR
-    entries = sorted(p.relative_to(folder).as_posix() for p in folder.glob("*/*.pb")
-                     if p.is_file()) if folder.is_dir() else []
-    entries = [e for e in entries if _ENTRY.match(e)]
+    entries = _cache_entries(folder)
     if not entries:
         raise FileNotFoundError(f"no autotune results under {folder} (run a GPU program "
                                 f"with that compile cache first)")
@@ -151,11 +157,8 @@ def check(cache: Path, table_dir: Path = TABLE_DIR) -> dict[str, dict[str, int]]
         with tarfile.open(archive, "r:gz") as tar:
             shipped.update(m.name for m in tar.getmembers() if _ENTRY.match(m.name))
     report: dict[str, dict[str, int]] = {}
-    for p in sorted(folder.glob("*/*.pb")) if folder.is_dir() else []:
-        name = p.relative_to(folder).as_posix()
-        if not _ENTRY.match(name):
-            continue
-        row = report.setdefault(p.parent.name, {"entries": 0, "from_tables": 0, "own": 0})
+    for name in _cache_entries(folder):
+        row = report.setdefault(name.split("/")[0], {"entries": 0, "from_tables": 0, "own": 0})
         row["entries"] += 1
         row["from_tables" if name in shipped else "own"] += 1
     return report
