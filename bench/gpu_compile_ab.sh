@@ -34,6 +34,16 @@
 #           emitter choice for non-gemm fusions, 715 of them "native"), emptied cache
 #   table   "chunk" with train.autotune_table on (the library default since session 53): the
 #           run copies dexjax/autotune_tables' shipped results into its emptied cache itself
+#   ptable  the pointer study's HVAT-SAC with the 512-unit angle-prior model (session 43's
+#           hvat_sac_angle_chi0_h512_m4 without its diagnostics, as `hvat_sac_p512`), root seed 0,
+#           5 seeds, 16 000 env steps, train.autotune_table on (the library default), emptied cache
+#   pchunk  the same strictly cold (train.autotune_table=false)
+#   record  after another arm (not first): `python -m dexjax.autotune check` and `record` of the
+#           arm just before it's compile cache, into $AB_TABLE_DIR/<card>-jaxlib<version>.tgz
+#           (default dexjax/autotune_tables, so later `table`/`ptable` arms of the call read it;
+#           <card> is nvidia-smi's name with spaces as _, or AB_CARD), and a copy with check.txt
+#           into $R/record/ (session 55: an H200 table from `chunk`; the H100 table grown by
+#           `ptable`'s pointer results, the cache holding the old table's entries too)
 # Each arm's autotune results (if any) come back as <arm>/autotune.tgz. Every arm but `table`
 # runs with train.autotune_table=false, i.e. strictly cold (`sac`'s plain SAC excepted: the
 # override rides on the hvat_sac_m4 variant).
@@ -54,6 +64,9 @@ mkdir -p "$R"
 # Every arm but `table` is strictly cold: train.autotune_table=false (session 53's shipped table off)
 TABLE_ARGS="--gpu-sized --seeds 5 --seed 0 --env-steps 16000 --variant hvat_sac_m4=hvat_sac:train.model_updates_per_round=200"
 ARGS="${TABLE_ARGS},train.autotune_table=false"
+P512=hvat_sac_p512=hvat_sac:dynamics.angle_prior=true,dynamics.chi=0.0,dynamics.hidden_size=512,train.model_updates_per_round=200
+P_TABLE_ARGS="--gpu-sized --seeds 5 --seed 0 --env-steps 16000 --variant $P512"
+RPY=${AB_RECORD_PY:-python3}
 arm() {  # tag cache spec [VAR=value ...]
   local tag=$1 cache=$2 spec=$3
   shift 3
@@ -66,6 +79,7 @@ arm() {  # tag cache spec [VAR=value ...]
 }
 CUBLAS="${ARGS},train.triton_gemm=false"
 AT=xla_gpu_per_fusion_autotune_cache_dir
+prev=
 for a in $ARMS; do
   c="$C/jc_$a"
   case ${a%%_*} in
@@ -93,6 +107,23 @@ for a in $ARMS; do
       [ -d "$C/jc_chunk/$AT" ] || { echo "tuned: no $C/jc_chunk/$AT (run chunk first)" >&2; exit 3; }
       mkdir -p "$c" && cp -r "$C/jc_chunk/$AT" "$c/"
       arm "$a" "$c" reach:hvat_sac_m4:170 ;;
+    ptable) ARGS=$P_TABLE_ARGS arm "$a" "$c" pointer:hvat_sac_p512:200 ;;
+    pchunk) ARGS="${P_TABLE_ARGS},train.autotune_table=false" arm "$a" "$c" pointer:hvat_sac_p512:200 ;;
+    record)
+      [ -n "$prev" ] || { echo "record: no arm before it to record" >&2; exit 3; }
+      card=${AB_CARD:-$(nvidia-smi --query-gpu=name --format=csv,noheader | head -1)}
+      ver=$(PYTHONPATH=/tmp/site:$PWD "$RPY" -c "import jaxlib; print(jaxlib.__version__)") || exit 3
+      tdir=${AB_TABLE_DIR:-dexjax/autotune_tables}
+      t="$tdir/${card// /_}-jaxlib$ver.tgz"
+      mkdir -p "$R/$a"
+      { echo "from $prev ($C/jc_$prev) into $t"
+        PYTHONPATH=/tmp/site:$PWD "$RPY" -m dexjax.autotune check --cache "$C/jc_$prev"
+        PYTHONPATH=/tmp/site:$PWD "$RPY" -m dexjax.autotune record --cache "$C/jc_$prev" --out "$t"
+      } > "$R/$a/check.txt" 2>&1 || { cat "$R/$a/check.txt" >&2; exit 3; }
+      cp "$t" "$R/$a/"
+      tar czf "$OUT/ab.tgz" -C "$R" .
+      continue ;;
     *) echo "unknown arm $a" >&2; exit 2 ;;
   esac
+  prev=$a
 done

@@ -5,6 +5,7 @@ folder it is given, named after the piece and the `--seed` in COMPARE_ARGS, so t
 check which work folder and tarball each piece ended up in.
 """
 import os
+import sys
 import subprocess
 import tarfile
 from pathlib import Path
@@ -186,3 +187,43 @@ def test_compile_ab_tuned_arm_seeds_only_the_autotune_results(tmp_path):
     with tarfile.open(out / "ab.tgz") as t:
         names = {m.name.lstrip("./") for m in t.getmembers() if m.isfile()}
     assert "tuned/autotune.tgz" in names, sorted(names)
+
+
+def test_compile_ab_record_packs_the_previous_arms_cache_as_a_table(tmp_path):
+    """``record``: after an arm, ``dexjax.autotune``'s real ``check`` and ``record`` of that
+    arm's compile cache into ``<card>-jaxlib<version>.tgz`` (spaces of the card's name as _),
+    copied back with check.txt under ``record/``; the pointer arms ``ptable`` (table on) and
+    ``pchunk`` (strictly cold) run the 512-unit model's variant; ``record`` first stops, rc 3."""
+    env, out, ab, cache = _ab_env(tmp_path, "record")
+    tables = tmp_path / "tables"
+    env.update(AB_RECORD_PY=sys.executable, AB_CARD="NVIDIA H200", AB_TABLE_DIR=str(tables))
+    r = subprocess.run(["bash", "bench/gpu_compile_ab.sh"], cwd=REPO, env=env,
+                       capture_output=True, text=True)
+    assert r.returncode == 3 and "no arm before it" in r.stderr, (r.returncode, r.stderr)
+    # a stub python that, like a GPU run, leaves one autotune result in its compile cache
+    py = Path(env["PYTHON"])
+    py.write_text(PY_STUB + 'd="$JAX_COMPILATION_CACHE_DIR/xla_gpu_per_fusion_autotune_cache_dir'
+                  '/0123abcd"; mkdir -p "$d"; echo tiling > "$d/deadbeef.pb"\n')
+    env["ARMS"] = "pchunk record ptable"
+    r = subprocess.run(["bash", "bench/gpu_compile_ab.sh"], cwd=REPO, env=env,
+                       capture_output=True, text=True)
+    assert r.returncode == 0, (r.returncode, r.stderr[-800:])
+    import jaxlib
+    name = f"NVIDIA_H200-jaxlib{jaxlib.__version__}.tgz"
+    with tarfile.open(tables / name) as t:
+        assert [m.name for m in t.getmembers()] == ["0123abcd/deadbeef.pb"]
+    check = (ab / "record" / "check.txt").read_text()
+    assert f"from pchunk ({cache}/jc_pchunk)" in check, check
+    assert "0123abcd: 1 results, 0 in dexjax's tables, 1 in none" in check, check
+    assert f"{name}: 1 autotune results" in check, check
+    lines = {a: (ab / a / "events.jsonl").read_text() for a in ("pchunk", "ptable")}
+    for a, line in lines.items():
+        assert "--tasks pointer --methods hvat_sac_p512 " in line, (a, line)
+        assert ("hvat_sac_p512=hvat_sac:dynamics.angle_prior=true,dynamics.chi=0.0,"
+                "dynamics.hidden_size=512,train.model_updates_per_round=200") in line, line
+        assert f"cache={cache}/jc_{a}" in line, line
+    assert "train.autotune_table=false" in lines["pchunk"], lines["pchunk"]
+    assert "autotune_table" not in lines["ptable"], lines["ptable"]
+    with tarfile.open(out / "ab.tgz") as t:
+        names = {m.name.lstrip("./") for m in t.getmembers() if m.isfile()}
+    assert {f"record/{name}", "record/check.txt", "ptable/autotune.tgz"} <= names, sorted(names)
