@@ -107,8 +107,8 @@ for a in $ARMS; do
       [ -d "$C/jc_chunk/$AT" ] || { echo "tuned: no $C/jc_chunk/$AT (run chunk first)" >&2; exit 3; }
       mkdir -p "$c" && cp -r "$C/jc_chunk/$AT" "$c/"
       arm "$a" "$c" reach:hvat_sac_m4:170 ;;
-    ptable) ARGS=$P_TABLE_ARGS arm "$a" "$c" pointer:hvat_sac_p512:200 ;;
-    pchunk) ARGS="${P_TABLE_ARGS},train.autotune_table=false" arm "$a" "$c" pointer:hvat_sac_p512:200 ;;
+    ptable) ARGS=$P_TABLE_ARGS arm "$a" "$c" pointer:hvat_sac_p512:240 ;;
+    pchunk) ARGS="${P_TABLE_ARGS},train.autotune_table=false" arm "$a" "$c" pointer:hvat_sac_p512:240 ;;
     record)
       [ -n "$prev" ] || { echo "record: no arm before it to record" >&2; exit 3; }
       card=${AB_CARD:-$(nvidia-smi --query-gpu=name --format=csv,noheader | head -1)}
