@@ -118,7 +118,7 @@ for a in $ARMS; do
       mkdir -p "$R/$a"
       { echo "from $prev ($C/jc_$prev) into $t"
         PYTHONPATH=/tmp/site:$PWD "$RPY" -m dexjax.autotune check --cache "$C/jc_$prev"
-        PYTHONPATH=/tmp/site:$PWD "$RPY" -m dexjax.autotune record --cache "$C/jc_$prev" --out "$t"
+        PYTHONPATH=/tmp/site:$PWD "$RPY" -m dexjax.autotune record --cache "$C/jc_$prev" --out "$t" --skip-shipped
       } > "$R/$a/check.txt" 2>&1 || { cat "$R/$a/check.txt" >&2; exit 3; }
       cp "$t" "$R/$a/"
       tar czf "$OUT/ab.tgz" -C "$R" .

@@ -30,9 +30,10 @@ strictly cold figures.
 See how many results of a run's cache the tables hold (the rest the runs autotuned themselves):
     python -m dexjax.autotune check --cache "$JAX_COMPILATION_CACHE_DIR"
 
-Record a table from a run's cache (on the card it is for):
+Record a table from a run's cache (on the card it is for; ``--skip-shipped`` leaves out what
+the other shipped tables hold, e.g. to grow a card's table after a run with the tables on):
     python -m dexjax.autotune record --cache "$JAX_COMPILATION_CACHE_DIR" \
-        --out dexjax/autotune_tables/NAME.tgz
+        --out dexjax/autotune_tables/NAME.tgz [--skip-shipped]
 """
 
 from __future__ import annotations
@@ -119,15 +120,35 @@ def _cache_entries(folder: Path) -> list[str]:
                               if p.is_file()) if _ENTRY.match(e)]
 
 
-def record(cache: Path, out: Path) -> int:
+def _table_names(table_dir: Path, leave_out: Path | None = None) -> set[str]:
+    """The ``<card>/<key>.pb`` names that ``table_dir/*.tgz`` hold (but ``leave_out``)."""
+    names: set[str] = set()
+    for archive in sorted(Path(table_dir).glob("*.tgz")):
+        if leave_out is not None and archive.resolve() == Path(leave_out).resolve():
+            continue
+        with tarfile.open(archive, "r:gz") as tar:
+            names.update(m.name for m in tar.getmembers() if _ENTRY.match(m.name))
+    return names
+
+
+def record(cache: Path, out: Path, skip_tables: Path | None = None) -> int:
     """Packs ``cache``'s autotune results (``<cache>/xla_gpu_per_fusion_autotune_cache_dir``)
     into the table ``out`` (tar.gz, ``<card>/<key>.pb`` members, sorted, no owners or
-    times); returns the number of entries. Raises ``FileNotFoundError`` when it has none."""
+    times); returns the number of entries. With ``skip_tables`` (a folder of tables), the
+    entries another table there holds (any ``*.tgz`` but ``out`` itself) are left out: a run
+    with ``train.autotune_table`` on has every shipped table's entries in its cache, other
+    cards' too, and only its own card's new results and ``out``'s old ones belong in ``out``.
+    Raises ``FileNotFoundError`` when nothing is left to pack."""
     folder = Path(cache) / CACHE_SUBDIR
     entries = _cache_entries(folder)
+    if skip_tables is not None:
+        other = _table_names(skip_tables, leave_out=out)
+        entries = [e for e in entries if e not in other]
     if not entries:
-        raise FileNotFoundError(f"no autotune results under {folder} (run a GPU program "
-                                f"with that compile cache first)")
+        raise FileNotFoundError(f"no autotune results under {folder}"
+                                + (f" that no other table of {skip_tables} holds"
+                                   if skip_tables is not None else "")
+                                + " (run a GPU program with that compile cache first)")
     Path(out).parent.mkdir(parents=True, exist_ok=True)
     with tarfile.open(out, "w:gz") as tar:
         for e in entries:
@@ -152,10 +173,7 @@ def check(cache: Path, table_dir: Path = TABLE_DIR) -> dict[str, dict[str, int]]
     the cache holds no results.
     """
     folder = Path(cache) / CACHE_SUBDIR
-    shipped: set[str] = set()
-    for archive in sorted(Path(table_dir).glob("*.tgz")):
-        with tarfile.open(archive, "r:gz") as tar:
-            shipped.update(m.name for m in tar.getmembers() if _ENTRY.match(m.name))
+    shipped = _table_names(table_dir)
     report: dict[str, dict[str, int]] = {}
     for name in _cache_entries(folder):
         row = report.setdefault(name.split("/")[0], {"entries": 0, "from_tables": 0, "own": 0})
@@ -171,12 +189,15 @@ def main(argv: list[str] | None = None) -> None:
     r = sub.add_parser("record", help="pack a compile cache's autotune results as a table")
     r.add_argument("--cache", required=True, help="the run's JAX compilation cache folder")
     r.add_argument("--out", required=True, help="the table to write (.tgz)")
+    r.add_argument("--skip-shipped", action="store_true", help="leave out the entries that "
+                   "dexjax's other shipped tables hold (after a run with the tables on)")
     c = sub.add_parser("check", help="after a run: how many of a compile cache's autotune "
                        "results dexjax's tables hold, and how many the runs made themselves")
     c.add_argument("--cache", required=True, help="the run's JAX compilation cache folder")
     args = p.parse_args(argv)
     if args.cmd == "record":
-        n = record(Path(args.cache), Path(args.out))
+        n = record(Path(args.cache), Path(args.out),
+                   TABLE_DIR if args.skip_shipped else None)
         print(f"{args.out}: {n} autotune results")
         return
     report = check(Path(args.cache))

@@ -111,6 +111,36 @@ def test_record_then_seed_round_trips(tmp_path):
         autotune.record(tmp_path / "empty", tmp_path / "x.tgz")
 
 
+def test_record_skip_tables_keeps_the_cards_own_and_the_old_table(tmp_path, monkeypatch,
+                                                                 capsys):
+    """Growing a table after a run with the tables on: ``skip_tables`` leaves out what another
+    table holds (another card's entries the run copied in), keeps ``out``'s old entries and the
+    run's new ones; nothing left is an error; the CLI's ``--skip-shipped`` reads TABLE_DIR."""
+    tables = tmp_path / "tables"
+    other, mine = "e" * 16, CARD
+    _table(tables / "other.tgz", {f"{other}/{'1' * 32}.pb": b"other card"})
+    _table(tables / "mine.tgz", {f"{mine}/{'2' * 32}.pb": b"old"})
+    cache = tmp_path / "cache"
+    folder = cache / autotune.CACHE_SUBDIR
+    assert autotune.seed_cache(tables, folder) == 2
+    (folder / mine / f"{'3' * 32}.pb").write_bytes(b"new")
+    assert autotune.record(cache, tables / "mine.tgz", skip_tables=tables) == 2
+    with tarfile.open(tables / "mine.tgz") as tar:
+        assert sorted(m.name for m in tar.getmembers()) == [f"{mine}/{'2' * 32}.pb",
+                                                             f"{mine}/{'3' * 32}.pb"]
+    assert autotune.record(cache, tmp_path / "all.tgz") == 3  # without: every entry
+    only_other = tmp_path / "c2"
+    autotune.seed_cache(tables, only_other / autotune.CACHE_SUBDIR)
+    (only_other / autotune.CACHE_SUBDIR / mine / f"{'2' * 32}.pb").unlink()
+    (only_other / autotune.CACHE_SUBDIR / mine / f"{'3' * 32}.pb").unlink()
+    with pytest.raises(FileNotFoundError, match="that no other table"):
+        autotune.record(only_other, tmp_path / "x.tgz", skip_tables=tables)
+    monkeypatch.setattr(autotune, "TABLE_DIR", tables)
+    autotune.main(["record", "--cache", str(cache), "--out", str(tables / "mine.tgz"),
+                   "--skip-shipped"])
+    assert "mine.tgz: 2 autotune results" in capsys.readouterr().out  # 3 without the flag
+
+
 def test_check_splits_a_runs_results_into_the_tables_and_its_own(tmp_path, capsys):
     """``check`` counts, per card folder, the entries a table supplied and the ones the run
     autotuned itself (names only: contents may differ); stray files are not entries. The CLI
@@ -148,15 +178,20 @@ def test_check_counts_the_whole_shipped_table_as_supplied(tmp_path):
 
 
 def test_the_shipped_table_is_valid_and_documented():
-    """The package's table(s): one card folder each, only entries, the count the README's
-    row states (the H100 table of session 53: 839)."""
+    """The package's tables: one card folder each, only entries, the count the README's row
+    states (the H100 table of session 53: 839; the H200 table of session 55: 824)."""
+    want = {"NVIDIA_H100_80GB_HBM3-jaxlib0.11.2.tgz": (CARD, 839),
+            "NVIDIA_H200-jaxlib0.11.2.tgz": ("ed0e56ab8b2a0ecb", 824)}
     tables = sorted(autotune.TABLE_DIR.glob("*.tgz"))
-    assert [t.name for t in tables] == ["NVIDIA_H100_80GB_HBM3-jaxlib0.11.2.tgz"], tables
-    with tarfile.open(tables[0]) as tar:
-        names = [m.name for m in tar.getmembers() if m.isfile()]
-    assert len(names) == 839 and {n.split("/")[0] for n in names} == {CARD}, names[:3]
+    assert [t.name for t in tables] == sorted(want), tables
     readme = (autotune.TABLE_DIR / "README.md").read_text()
-    assert tables[0].name in readme and CARD in readme and "| 839 |" in readme
+    for t in tables:
+        card, n = want[t.name]
+        with tarfile.open(t) as tar:
+            names = [m.name for m in tar.getmembers() if m.isfile()]
+        assert len(names) == n and {x.split("/")[0] for x in names} == {card}, names[:3]
+        row = next(line for line in readme.splitlines() if line.startswith(f"| `{t.name}`"))
+        assert card in row and f"| {n} |" in row, row
 
 
 def test_an_unwritable_cache_is_a_warning_not_an_error(tmp_path, monkeypatch):
