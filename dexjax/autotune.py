@@ -22,7 +22,10 @@ Measured (bench/README GPU "Session 53", one H100, the ``--gpu-sized`` reach HVA
 - the median seed at 0.9: 60.3 s -> 46.6 s;
 and through ``dexjax.train``'s own copy on a slower-compiling H100 host (session 54): the
 chunk's compile 56.4-62.8 s -> 31.4-33.0 s, 0.9 at 82.4-90.0 s -> 56.9-60.8 s, every entry
-matched and both runs repeated session 53's returns exactly.
+matched and both runs repeated session 53's returns exactly. On an H200 (session 55, its own
+table, three machines): the chunk's compile 77.9-79.0 s -> 49.3-54.5 s on the slow machine
+that recorded it, 42.0 s -> 25.9 s on a fast one, 0.9 at 63.7 s -> 49.6 s there, every run
+returning the recording run's value exactly.
 
 Runs that read a table are reported as "cold compile, shipped autotune table", apart from the
 strictly cold figures.

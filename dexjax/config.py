@@ -436,7 +436,9 @@ class TrainConfig:
     persistent compile cache (``make`` sets one). Measured (session 53, H100, reach HVAT-SAC
     4x at ``--gpu-sized``): the chunk's cold compile 38.5 -> 24.0 s with the same tilings,
     0.9 reached 60.3 -> 46.6 s; session 54, another H100 host, this switch's own copy: 56.4-62.8
-    -> 31.4-33.0 s, 82.4-90.0 -> 56.9-60.8 s. No effect on the CPU."""
+    -> 31.4-33.0 s, 82.4-90.0 -> 56.9-60.8 s; session 55, H200 (the table of its own):
+    77.9-79.0 -> 49.3-54.5 s on the slow machine that recorded it, 42.0 -> 25.9 s on a fast
+    one, 0.9 at 63.7 -> 49.6 s there. No effect on the CPU."""
 
 
 @dataclasses.dataclass(frozen=True)
