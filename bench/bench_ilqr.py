@@ -181,14 +181,21 @@ def run(quick: bool) -> list[dict]:
     return rows
 
 
-def _run_batch(batch: int, quick: bool) -> list[dict]:
+def _problem(batch: int):
+    """The bench's batch of problems: ``(params, X0 [B, n], U0 [B, H, m], G [B, n])``."""
     kp, kx, kg = jax.random.split(jax.random.PRNGKey(0), 3)
-    p = _params(kp)
     X0 = jax.random.normal(kx, (batch, N))
     G = jax.random.normal(kg, (batch, N))
-    U0 = jnp.zeros((batch, HOR, M))
+    return _params(kp), X0, jnp.zeros((batch, HOR, M)), G
+
+
+def _size(batch: int) -> str:
+    return f"B{batch}xH{HOR}xI{ITERS} mlp{N}+{M}-{H1}-{H2}"
+
+
+def _run_batch(batch: int, quick: bool) -> list[dict]:
+    p, X0, U0, G = _problem(batch)
     peak = _matmul_gflops()
-    rows, size = [], f"B{batch}xH{HOR}xI{ITERS} mlp{N}+{M}-{H1}-{H2}"
 
     # Peer: a few problems one at a time, extrapolated to the batch.
     n_ref = 2 if quick else 4
@@ -196,45 +203,88 @@ def _run_batch(batch: int, quick: bool) -> list[dict]:
     reference_ilqr(p, X0[0], U0[0], G[0], cfg_ref)  # compile
     t0 = time.perf_counter()
     ref_costs = [reference_ilqr(p, X0[i], U0[i], G[i], cfg_ref)[2] for i in range(n_ref)]
-    ref_s = (time.perf_counter() - t0) / n_ref * batch
+    ref = {"peer_throughput": batch / ((time.perf_counter() - t0) / n_ref * batch),
+           "peer_mean_cost_first": float(np.mean(ref_costs)), "n_ref": n_ref}
 
     # "map": lax.map over problems in one jit (planner.batch_solver, the CPU default of HVAT
     # planning); on the GPU it would serialise 4096 solves, so it is timed on CPU only.
     variants = [("sequential", "vmap"), ("parallel", "vmap")]
     if jax.default_backend() == "cpu":
         variants.append(("parallel", "map"))
-    for ls, mode in variants:
-        # vmap on CPU: linearise 5 steps at a time (cache-sized, PlannerConfig docs);
-        # otherwise the default whole-horizon linearisation.
-        chunk = 5 if (mode == "vmap" and jax.default_backend() == "cpu") else 0
-        cfg = planner.resolve_line_search_chunk(
-            PlannerConfig(horizon=HOR, max_iterations=ITERS, line_search=ls,
-                          linearize_chunk=chunk), planner.resolve_batch_mode(mode))
-        solve = jax.jit(planner.batch_solver(
-            lambda x0, U, g: planner.ilqr(mlp, cost, x0, U, cfg, p, g), mode))
-        t = time_fn(lambda: solve(X0, U0, G), warmup=1, repeats=2 if quick else 3)
-        _, _, info = solve(X0, U0, G)
-        jac = lqr.resolve_jacobian(cfg.jacobian, lambda x, u: mlp(p, x, u), X0[0], U0[0, 0])
-        fl = float(np.sum(_flops(np.asarray(info.iterations), np.asarray(info.num_backward_passes),
-                                 np.asarray(info.num_rollouts), jac)))
-        gflops = fl / t["median_s"] / 1e9
-        name = f"ilqr_{ls}" + ("_lax_map" if mode == "map" else "")
-        rows.append(row(name, size, t["median_s"], batch / t["median_s"], "problems/s",
-                        peer="reference iLQR (python loops, 1 problem at a time)",
-                        peer_throughput=batch / ref_s,
-                        final_mean_cost=float(jnp.mean(info.cost_final)),
-                        initial_mean_cost=float(jnp.mean(info.cost_initial)),
-                        peer_mean_cost_first=float(np.mean(ref_costs)),
-                        ours_mean_cost_first=float(jnp.mean(info.cost_final[:n_ref])),
-                        mean_iterations=float(jnp.mean(info.iterations)),
-                        mean_rollouts=float(jnp.mean(info.num_rollouts)),
-                        linearize_chunk=chunk, jacobian=jac,
-                        line_search_chunk=cfg.line_search_chunk,
-                        riccati_precision=cfg.riccati_precision,
-                        mean_backward_passes=float(jnp.mean(info.num_backward_passes)),
-                        gflops=gflops, matmul_gflops=peak, fraction_of_matmul=gflops / peak,
-                        batch=batch))
+    rows = [variant_row(p, X0, U0, G, ls, mode, peak, ref, quick) for ls, mode in variants]
+    if jax.default_backend() == "cpu":
+        rows += host_devices_rows(batch, quick, peak, ref)
     return rows
+
+
+def variant_row(p, X0, U0, G, ls: str, mode: str, peak: float, ref: dict, quick: bool,
+                mesh=None) -> dict:
+    """One timed solve of the batch: ``line_search`` ``ls``, ``batch_solver`` mode ``mode``
+    (with ``mesh``: each device maps its share), its FLOP rate against ``peak`` and the
+    reference peer ``ref`` measured in the same run."""
+    batch = int(X0.shape[0])
+    # vmap on CPU: linearise 5 steps at a time (cache-sized, PlannerConfig docs);
+    # otherwise the default whole-horizon linearisation.
+    chunk = 5 if (mode == "vmap" and jax.default_backend() == "cpu") else 0
+    cfg = planner.resolve_line_search_chunk(
+        PlannerConfig(horizon=HOR, max_iterations=ITERS, line_search=ls,
+                      linearize_chunk=chunk), planner.resolve_batch_mode(mode, mesh))
+    solve = jax.jit(planner.batch_solver(
+        lambda x0, U, g: planner.ilqr(mlp, cost, x0, U, cfg, p, g), mode, mesh))
+    t = time_fn(lambda: solve(X0, U0, G), warmup=1, repeats=2 if quick else 3)
+    _, _, info = solve(X0, U0, G)
+    jac = lqr.resolve_jacobian(cfg.jacobian, lambda x, u: mlp(p, x, u), X0[0], U0[0, 0])
+    fl = float(np.sum(_flops(np.asarray(info.iterations), np.asarray(info.num_backward_passes),
+                             np.asarray(info.num_rollouts), jac)))
+    gflops = fl / t["median_s"] / 1e9
+    ndev = 1 if mesh is None else int(mesh.devices.size)
+    name = f"ilqr_{ls}" + ("_lax_map" if mode == "map" else "") + \
+        (f"_{ndev}dev" if ndev > 1 else "")
+    n_ref = ref["n_ref"]
+    return row(name, _size(batch), t["median_s"], batch / t["median_s"], "problems/s",
+               peer="reference iLQR (python loops, 1 problem at a time)",
+               peer_throughput=ref["peer_throughput"],
+               final_mean_cost=float(jnp.mean(info.cost_final)),
+               initial_mean_cost=float(jnp.mean(info.cost_initial)),
+               peer_mean_cost_first=ref["peer_mean_cost_first"],
+               ours_mean_cost_first=float(jnp.mean(info.cost_final[:n_ref])),
+               mean_iterations=float(jnp.mean(info.iterations)),
+               mean_rollouts=float(jnp.mean(info.num_rollouts)),
+               linearize_chunk=chunk, jacobian=jac,
+               line_search_chunk=cfg.line_search_chunk,
+               riccati_precision=cfg.riccati_precision,
+               mean_backward_passes=float(jnp.mean(info.num_backward_passes)),
+               gflops=gflops, matmul_gflops=peak, fraction_of_matmul=gflops / peak,
+               batch=batch, devices=ndev)
+
+
+def host_devices_rows(batch: int, quick: bool, peak: float, ref: dict,
+                      ndev: int | None = None) -> list[dict]:
+    """The CPU default (``map``, parallel search) on every core: a child process with
+    ``ndev`` host devices (default: the machine's cores; the count is fixed when jax starts,
+    so it cannot be this process), each mapping over its ``batch / ndev`` problems
+    (``batch_solver(..., mesh=...)``). The 2048^3 matmul that ``peak`` measures runs on every
+    core too, so this row is the like-for-like fraction. Its FLOP rate is against this
+    process's ``peak`` and its peer ``ref``, both measured in the same run. None on one core
+    or when the batch does not split."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    ndev = ndev or (os.cpu_count() or 1)
+    if ndev < 2 or batch % ndev:
+        return []
+    env = dict(os.environ, JAX_PLATFORMS="cpu",
+               XLA_FLAGS=" ".join([os.environ.get("XLA_FLAGS", ""),
+                                   f"--xla_force_host_platform_device_count={ndev}"]))
+    args = [sys.executable, "-m", "bench.ilqr_host_devices", "--batch", str(batch),
+            "--peak", repr(peak), "--ref", json.dumps(ref)] + (["--quick"] if quick else [])
+    r = subprocess.run(args, env=env, capture_output=True, text=True, timeout=1800)
+    if r.returncode != 0:
+        raise RuntimeError(f"bench.ilqr_host_devices failed (rc {r.returncode}):\n"
+                           f"{(r.stdout + r.stderr)[-3000:]}")
+    return [json.loads(line) for line in r.stdout.splitlines() if line.startswith("{")]
 
 
 if __name__ == "__main__":

@@ -200,7 +200,9 @@ class PlannerConfig:
     """How a batch of planning problems (HVAT) is solved: ``"vmap"`` (one batched solve: every
     loop runs until the slowest problem ends; the GPU's choice), ``"map"`` (``lax.map``, one
     problem after another inside the same jit; 2x faster at B64 on a 2-core CPU, see
-    bench/README.md) or ``"auto"`` (map on a single CPU device, vmap otherwise)."""
+    bench/README.md) or ``"auto"`` (map on a single CPU device, vmap otherwise). With a CPU
+    device mesh, ``planner.batch_solver(..., mesh=)`` maps on each device (1.9x at B256 on 2
+    cores, bench/README CPU "Session 55"); the trainer does not pass its mesh yet."""
     regularization: str = "state"
     """``"state"`` (V'_xx + mu I, eqs. 11-12) or ``"control"`` (Q_uu + mu I)."""
     second_order: bool = False

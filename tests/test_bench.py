@@ -209,3 +209,25 @@ def test_serial_compiles_wrapper_runs_experiments_and_rejects_other_commands():
     assert ok.returncode == 0 and "--gpu-sized" in ok.stdout, ok.stderr[-500:]
     bad = subprocess.run([script, "-m", "bench"], env=env, capture_output=True, text=True)
     assert bad.returncode == 2 and "usage" in bad.stderr
+
+
+def test_ilqr_host_devices_row_solves_the_same_batch_on_every_core():
+    """``bench_ilqr.host_devices_rows``: a child process with 2 host devices runs the CPU
+    default (parallel search, ``map``) with each device mapping its half of the batch; its
+    row is the same solve as this process's one-device row (same final costs), named and
+    counted as such, its fraction against the peak it is given; no row on one core or for a
+    batch that does not split."""
+    from bench import bench_ilqr as b
+
+    ref = {"peer_throughput": 10.0, "peer_mean_cost_first": 1.0, "n_ref": 2}
+    p, X0, U0, G = b._problem(4)
+    one = b.variant_row(p, X0, U0, G, "parallel", "map", 100.0, ref, quick=True)
+    (two,) = b.host_devices_rows(4, True, 100.0, ref, ndev=2)
+    assert two["kernel"] == "ilqr_parallel_lax_map_2dev" and two["devices"] == 2, two
+    assert one["kernel"] == "ilqr_parallel_lax_map" and one["devices"] == 1, one
+    assert two["batch"] == 4 and two["peer_throughput"] == 10.0, two
+    assert abs(two["fraction_of_matmul"] - two["gflops"] / 100.0) < 1e-12, two
+    assert abs(two["final_mean_cost"] - one["final_mean_cost"]) < 1e-4 * one["final_mean_cost"]
+    assert two["mean_iterations"] == one["mean_iterations"], (one, two)
+    assert b.host_devices_rows(4, True, 100.0, ref, ndev=1) == []
+    assert b.host_devices_rows(5, True, 100.0, ref, ndev=2) == []

@@ -555,3 +555,45 @@ def test_batch_solver_modes_equal_python_loop(mode):
         np.testing.assert_allclose(Xb[i], Xi, rtol=1e-5, atol=1e-6)
     with pytest.raises(ValueError, match="batch mode"):
         planner.batch_solver(one, "pmap")
+
+
+_MESH_CHILD = r'''
+import jax, jax.numpy as jnp, numpy as np
+from dexjax import planner
+from dexjax.config import PlannerConfig
+assert jax.device_count() == 2, jax.devices()
+A = jnp.array([[1.0, 0.1], [0.0, 1.0]]); Bm = jnp.array([[0.0], [0.1]])
+dyn_fn = lambda p, x, u: A @ x + Bm @ u + p * jnp.sin(x)
+cost_fn = lambda g, x, u, t: jnp.sum((x - g) ** 2) + 0.1 * jnp.sum(u ** 2)
+cfg = PlannerConfig(horizon=5, max_iterations=5)
+X0 = jnp.array([[1.0, 0.0], [0.5, -0.5], [-1.0, 0.2], [0.3, 0.9]]); G = jnp.zeros((4, 2))
+one = lambda x0, g: planner.ilqr(dyn_fn, cost_fn, x0, jnp.zeros((5, 1)), cfg, 0.05, g)[:2]
+mesh = jax.sharding.Mesh(np.array(jax.devices()), ("data",))
+assert planner.resolve_batch_mode("auto") == "vmap"          # a CPU mesh, none given
+assert planner.resolve_batch_mode("auto", mesh) == "map"     # each device maps its share
+f = jax.jit(planner.batch_solver(one, "auto", mesh))
+Ub = f(X0, G)[1]
+assert len(Ub.sharding.device_set) == 2, Ub.sharding         # the solves ran on both devices
+for i in range(4):
+    np.testing.assert_allclose(Ub[i], jax.jit(one)(X0[i], G[i])[1], rtol=1e-5, atol=1e-6)
+try:
+    f(X0[:3], G[:3])
+except ValueError as e:
+    assert "3" in str(e) and "2 devices" in str(e) and "'data'" in str(e), e
+else:
+    raise AssertionError("a batch of 3 over 2 devices was accepted")
+print("MESH-OK")
+'''
+
+
+def test_batch_solver_maps_each_devices_share_of_a_cpu_mesh():
+    """``batch_solver(fn, "auto", mesh)`` on 2 host CPU devices (a child process: the device
+    count is fixed when jax starts): each device maps over its half of the batch, every
+    problem solved as alone; a batch that does not split over the devices is refused."""
+    import os
+    env = dict(os.environ, JAX_PLATFORMS="cpu",
+               XLA_FLAGS=" ".join([os.environ.get("XLA_FLAGS", ""),
+                                   "--xla_force_host_platform_device_count=2"]))
+    r = subprocess.run([sys.executable, "-c", _MESH_CHILD], env=env, capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 0 and "MESH-OK" in r.stdout, (r.stdout + r.stderr)[-3000:]

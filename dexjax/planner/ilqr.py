@@ -396,28 +396,58 @@ def ilqr(dynamics_fn: DynamicsFn, cost_fn: CostFn, x0: jax.Array, U0: jax.Array,
     return c.X, c.U, info
 
 
-def resolve_batch_mode(mode: str) -> str:
-    """``"auto"`` -> ``"map"`` on a single CPU device, ``"vmap"`` elsewhere; others unchanged."""
+def resolve_batch_mode(mode: str, mesh: "jax.sharding.Mesh | None" = None) -> str:
+    """``"auto"`` -> ``"map"`` on CPU devices (one device, or each device of ``mesh``),
+    ``"vmap"`` elsewhere (a GPU or TPU, or a CPU device mesh given no ``mesh``: there jit's
+    partitioner splits the vmapped batch across the devices); other modes unchanged."""
     if mode == "auto":
-        return "map" if (jax.default_backend() == "cpu" and jax.device_count() == 1) else "vmap"
+        cpu = jax.default_backend() == "cpu"
+        return "map" if cpu and (mesh is not None or jax.device_count() == 1) else "vmap"
     return mode
 
 
-def batch_solver(fn: Callable, mode: str = "auto") -> Callable:
+def batch_solver(fn: Callable, mode: str = "auto",
+                 mesh: "jax.sharding.Mesh | None" = None) -> Callable:
     """Maps ``fn(*args)`` over the leading axis of every arg, for a batch of planning problems.
 
     Args:
       fn: one problem, e.g. ``lambda x0, goal: ilqr(...)``.
       mode: ``"vmap"`` (one batched program; loops run to the slowest problem), ``"map"``
         (``lax.map``: problems one after another in the same jit) or ``"auto"`` (``"map"`` on a
-        single CPU device, where it measured 2x faster at B64, ``"vmap"`` elsewhere, including
-        a CPU device mesh, whose batch axis is split across devices).
+        single CPU device, where it measured 2x faster at B64, or on each device of a CPU
+        ``mesh``; ``"vmap"`` elsewhere, including a CPU device mesh given no ``mesh``, whose
+        batch axis jit's partitioner splits across devices).
+      mesh: with ``"map"``, a device mesh whose first axis splits the batch: each device
+        maps over its ``B / D`` problems at once (``jax.shard_map``), so a multi-core CPU with
+        that many host devices (``XLA_FLAGS=--xla_force_host_platform_device_count=D``) solves
+        on every core. Measured (bench/README CPU "Session 55", 2 cores, B256 x H15 x 20, the
+        bench MLP): 3.49 s on one device, 1.85 s mapped on each of 2, 3.90 s vmapped across 2
+        by the partitioner. ``B`` must be divisible by ``D``. Ignored with ``"vmap"`` (the
+        partitioner already splits a sharded batch).
     Returns:
-      ``batched(*args)`` with outputs stacked on a leading batch axis in both modes.
+      ``batched(*args)`` with outputs stacked on a leading batch axis in every mode.
     """
-    mode = resolve_batch_mode(mode)
+    mode = resolve_batch_mode(mode, mesh)
     if mode == "vmap":
         return jax.vmap(fn)
     if mode != "map":
         raise ValueError(f"batch mode must be 'auto', 'vmap' or 'map', got {mode!r}")
-    return lambda *args: jax.lax.map(lambda a: fn(*a), args)
+    mapped = lambda *args: jax.lax.map(lambda a: fn(*a), args)  # noqa: E731
+    if mesh is None or mesh.devices.size == 1:
+        return mapped
+    axis = mesh.axis_names[0]
+    ndev = mesh.shape[axis]
+    spec = jax.sharding.PartitionSpec(axis)
+
+    def sharded(*args):
+        batch = {int(x.shape[0]) for x in jax.tree_util.tree_leaves(args)}
+        if len(batch) != 1 or next(iter(batch)) % ndev:
+            raise ValueError(f"batch_solver: a batch of {sorted(batch)} problems does not "
+                             f"split over the {ndev} devices of mesh axis {axis!r}")
+        # check_vma=False: the solver's loop carries start unvarying (constants) and become
+        # per-device values, which shard_map's type check would reject; each device's
+        # problems are independent, so no value is shared across devices.
+        return jax.shard_map(mapped, mesh=mesh, in_specs=spec, out_specs=spec,
+                             check_vma=False)(*args)
+
+    return sharded
