@@ -201,8 +201,10 @@ class PlannerConfig:
     loop runs until the slowest problem ends; the GPU's choice), ``"map"`` (``lax.map``, one
     problem after another inside the same jit; 2x faster at B64 on a 2-core CPU, see
     bench/README.md) or ``"auto"`` (map on a single CPU device, vmap otherwise). With a CPU
-    device mesh, ``planner.batch_solver(..., mesh=)`` maps on each device (1.9x at B256 on 2
-    cores, bench/README CPU "Session 55"); the trainer does not pass its mesh yet."""
+    device mesh (``XLA_FLAGS=--xla_force_host_platform_device_count=D``), ``"auto"`` maps
+    on each device (``planner.batch_solver(..., mesh=)``; the trainer passes its mesh: 1.9x at
+    B256 on 2 cores in the bench, 1.19x on a trainer planning round, bench/README CPU
+    "Session 55")."""
     regularization: str = "state"
     """``"state"`` (V'_xx + mu I, eqs. 11-12) or ``"control"`` (Q_uu + mu I)."""
     second_order: bool = False

@@ -226,3 +226,54 @@ def _main() -> None:
 
 if __name__ == "__main__":
     _main_train() if sys.argv[1:] == ["train"] else _main()
+
+
+_PLAN_CHILD = r'''
+import sys
+import jax, jax.numpy as jnp, numpy as np
+sys.path.insert(0, "tests")
+from test_train import tiny
+from dexjax import dynamics as dyn, envs
+from dexjax.train import sharding, step as step_lib
+assert jax.device_count() == 2, jax.devices()
+cfg = tiny()
+env = envs.make(cfg.env.task, cfg=cfg.env)
+agent = step_lib.make_agent(cfg, env.observation_size, env.action_size)
+kd, ka, ks, kg, kp = jax.random.split(jax.random.PRNGKey(0), 5)
+S, B = 2, cfg.train.plan_batch
+dp = dyn.fold(dyn.init(kd, cfg.dynamics, env.state_size, env.action_size, None).params)
+pp = agent.policy_params(agent.init(ka))
+s0 = 0.1 * jax.random.normal(ks, (S, B, env.state_size))
+goals = jax.vmap(jax.vmap(env.sample_goal))(jax.random.split(kg, (S, B)))
+keys = jax.random.split(kp, S)
+# the trainer's seed vmap; a fresh function each time (jax caches traces by function, and
+# the mesh is read while tracing, as in the trainer's freshly traced step)
+seeds = lambda: jax.vmap(step_lib.make_hvat_solver(cfg, env, agent), in_axes=(None, None, 0, 0, 0))
+ref = jax.jit(seeds())(dp, pp, s0, goals, keys)           # no mesh: lax.map on one device
+mesh = sharding.make_mesh(cfg)
+token = sharding._TRACE_MESH.set(mesh)                    # as constrain_step does
+try:
+    text = str(jax.make_jaxpr(seeds())(dp, pp, s0, goals, keys))
+    got = jax.jit(seeds())(dp, pp, s0, goals, keys)
+    odd = str(jax.make_jaxpr(seeds())(dp, pp, s0[:, :3], goals[:, :3], keys))
+finally:
+    sharding._TRACE_MESH.reset(token)
+assert "shard_map" in text, "no per-device map on the CPU mesh"
+assert "shard_map" not in odd, "a batch of 3 over 2 devices was split"
+for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(ref)):
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-5)
+print("PLAN-OK")
+'''
+
+
+def test_hvat_planning_maps_each_devices_share_on_a_cpu_mesh():
+    """Inside ``constrain_step`` on a 2-device CPU mesh (a child process), HVAT planning
+    (``make_hvat_solver`` under the seed vmap) maps each device's share of the batch
+    (``shard_map`` in the program) and plans exactly what the one-device ``lax.map`` plans;
+    a batch that does not split keeps jit's partitioner."""
+    env = dict(os.environ, XLA_FLAGS=" ".join([os.environ.get("XLA_FLAGS", ""),
+                                               "--xla_force_host_platform_device_count=2"]),
+               JAX_PLATFORMS="cpu")
+    r = subprocess.run([sys.executable, "-c", _PLAN_CHILD], env=env, cwd=HERE.parent,
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0 and "PLAN-OK" in r.stdout, (r.stdout + r.stderr)[-4000:]

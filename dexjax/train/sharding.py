@@ -195,6 +195,13 @@ def constrain_step(train_step: Callable, shardings: Any, mesh: Mesh) -> Callable
     return step
 
 
+def trace_mesh() -> Mesh | None:
+    """The mesh ``constrain_step`` is tracing the train step with; None outside it. HVAT
+    planning reads it to map each device's share of the batch on a CPU mesh
+    (``planner.batch_solver(..., mesh=)``)."""
+    return _TRACE_MESH.get()
+
+
 def constrain_batch(x: Any) -> Any:
     """Splits the leading (batch) axis of every leaf of ``x`` along the data axis of the mesh
     that ``constrain_step`` is tracing with; identity outside it or where the batch does not

@@ -153,12 +153,11 @@ def make_hvat_solver(cfg: Config, env, agent: Agent, predict: Callable = dyn.pre
     ``predict(params, s, u) -> s'`` is the model planned on (``dyn.predict``, or
     ``env.true_model_step`` for ``train.hvat_dynamics="true"``);
     ``X [B, H+1, n]``, ``U [B, H, m]`` clipped to [-1, 1], ``info`` an ``ILQRInfo`` of
-    ``[B]`` arrays. Batched by ``planner.batch_solver(cfg.planner.batch_mode)``. Pure; also
-    what ``bench/profile_plan.py`` times on its own.
+    ``[B]`` arrays. Batched by ``planner.batch_solver(cfg.planner.batch_mode)``, with the
+    mesh of ``sharding.constrain_step`` when one is tracing (each CPU device maps its share).
+    Pure; also what ``bench/profile_plan.py`` times on its own.
     """
     H = cfg.planner.horizon
-    mode = planner.resolve_batch_mode(cfg.planner.batch_mode)
-    pcfg = planner.resolve_line_search_chunk(cfg.planner, mode)
 
     def hvat_cost(goal, x, u, t_):
         return env.cost(x, u, goal)
@@ -167,6 +166,15 @@ def make_hvat_solver(cfg: Config, env, agent: Agent, predict: Callable = dyn.pre
         return agent.policy_apply(pp, env.obs(x, goal), k, False)
 
     def solve_batch(params, pol_params, s0, goals, key):
+        # Inside ``constrain_step`` on a CPU device mesh, each device maps over its share of
+        # the batch (bench/README CPU "Session 55": 1.9x at B256 on 2 cores against the
+        # partitioned vmap); one device or no mesh: as before.
+        mesh = sharding.trace_mesh()
+        if mesh is not None and s0.shape[0] % mesh.size:
+            mesh = None  # a batch that does not split: jit's partitioner, as before
+        mode = planner.resolve_batch_mode(cfg.planner.batch_mode, mesh)
+        pcfg = planner.resolve_line_search_chunk(cfg.planner, mode)
+
         def solve(x0, goal, k):
             _, U0 = planner.policy_rollout(predict, params,
                                            lambda pp, x, kk: policy_fn(pp, x, kk, goal),
@@ -175,7 +183,7 @@ def make_hvat_solver(cfg: Config, env, agent: Agent, predict: Callable = dyn.pre
                                       dyn_params=params, cost_params=goal)
             return X, jnp.clip(U, -1.0, 1.0), info
 
-        return planner.batch_solver(solve, mode)(
+        return planner.batch_solver(solve, mode, mesh)(
             s0, goals, jax.random.split(key, s0.shape[0]))
 
     return solve_batch
