@@ -39,11 +39,11 @@
 #           5 seeds, 16 000 env steps, train.autotune_table on (the library default), emptied cache
 #   pchunk  the same strictly cold (train.autotune_table=false)
 #   record  after another arm (not first): `python -m dexjax.autotune check` and `record` of the
-#           arm just before it's compile cache, into $AB_TABLE_DIR/<card>-jaxlib<version>.tgz
+#           arm just before it (its compile cache), into $AB_TABLE_DIR/<card>-jaxlib<version>.tgz
 #           (default dexjax/autotune_tables, so later `table`/`ptable` arms of the call read it;
 #           <card> is nvidia-smi's name with spaces as _, or AB_CARD), and a copy with check.txt
 #           into $R/record/ (session 55: an H200 table from `chunk`; the H100 table grown by
-#           `ptable`'s pointer results, the cache holding the old table's entries too)
+#           `ptable`'s pointer results; --skip-shipped leaves out the other tables' entries)
 # Each arm's autotune results (if any) come back as <arm>/autotune.tgz. Every arm but `table`
 # runs with train.autotune_table=false, i.e. strictly cold (`sac`'s plain SAC excepted: the
 # override rides on the hvat_sac_m4 variant).
