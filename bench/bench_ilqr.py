@@ -65,6 +65,10 @@ inner loops by fusing the mu retries into one vectorised backward pass over seve
 
 from __future__ import annotations
 
+import json
+import os
+import subprocess
+import sys
 import time
 
 import jax
@@ -267,11 +271,6 @@ def host_devices_rows(batch: int, quick: bool, peak: float, ref: dict,
     core too, so this row is the like-for-like fraction. Its FLOP rate is against this
     process's ``peak`` and its peer ``ref``, both measured in the same run. None on one core
     or when the batch does not split."""
-    import json
-    import os
-    import subprocess
-    import sys
-
     ndev = ndev or (os.cpu_count() or 1)
     if ndev < 2 or batch % ndev:
         return []
@@ -288,8 +287,5 @@ def host_devices_rows(batch: int, quick: bool, peak: float, ref: dict,
 
 
 if __name__ == "__main__":
-    import json
-    import sys
-
     for r in run("--full" not in sys.argv):
         print(json.dumps(r))

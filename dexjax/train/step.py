@@ -167,8 +167,8 @@ def make_hvat_solver(cfg: Config, env, agent: Agent, predict: Callable = dyn.pre
 
     def solve_batch(params, pol_params, s0, goals, key):
         # Inside ``constrain_step`` on a CPU device mesh, each device maps over its share of
-        # the batch (bench/README CPU "Session 55": 1.9x at B256 on 2 cores against the
-        # partitioned vmap); one device or no mesh: as before.
+        # the batch (bench/README CPU "Session 55", 2 host devices: one round 1.19x faster
+        # than the partitioned vmap); one device, a GPU or no mesh: as before.
         mesh = sharding.trace_mesh()
         if mesh is not None and s0.shape[0] % mesh.size:
             mesh = None  # a batch that does not split: jit's partitioner, as before
