@@ -38,6 +38,8 @@
 #           hvat_sac_angle_chi0_h512_m4 without its diagnostics, as `hvat_sac_p512`), root seed 0,
 #           5 seeds, 16 000 env steps, train.autotune_table on (the library default), emptied cache
 #   pchunk  the same strictly cold (train.autotune_table=false)
+#   plong   `ptable` for 48 000 env steps (session 56: the pointer to 0.9 normalised with the
+#           library's defaults, the tables on; six evaluations, the oracle of root seed 0's goals)
 #   record  after another arm (not first): `python -m dexjax.autotune check` and `record` of the
 #           arm just before it (its compile cache), into $AB_TABLE_DIR/<card>-jaxlib<version>.tgz
 #           (default dexjax/autotune_tables, so later `table`/`ptable` arms of the call read it;
@@ -66,6 +68,7 @@ TABLE_ARGS="--gpu-sized --seeds 5 --seed 0 --env-steps 16000 --variant hvat_sac_
 ARGS="${TABLE_ARGS},train.autotune_table=false"
 P512=hvat_sac_p512=hvat_sac:dynamics.angle_prior=true,dynamics.chi=0.0,dynamics.hidden_size=512,train.model_updates_per_round=200
 P_TABLE_ARGS="--gpu-sized --seeds 5 --seed 0 --env-steps 16000 --variant $P512"
+P_LONG_ARGS="--gpu-sized --seeds 5 --seed 0 --env-steps 48000 --variant $P512"
 RPY=${AB_RECORD_PY:-python3}
 arm() {  # tag cache spec [VAR=value ...]
   local tag=$1 cache=$2 spec=$3
@@ -109,6 +112,7 @@ for a in $ARMS; do
       arm "$a" "$c" reach:hvat_sac_m4:170 ;;
     ptable) ARGS=$P_TABLE_ARGS arm "$a" "$c" pointer:hvat_sac_p512:240 ;;
     pchunk) ARGS="${P_TABLE_ARGS},train.autotune_table=false" arm "$a" "$c" pointer:hvat_sac_p512:240 ;;
+    plong) ARGS=$P_LONG_ARGS arm "$a" "$c" pointer:hvat_sac_p512:280 ;;
     record)
       [ -n "$prev" ] || { echo "record: no arm before it to record" >&2; exit 3; }
       card=${AB_CARD:-$(nvidia-smi --query-gpu=name --format=csv,noheader | head -1)}
