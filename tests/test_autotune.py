@@ -179,9 +179,9 @@ def test_check_counts_the_whole_shipped_table_as_supplied(tmp_path):
 
 def test_the_shipped_table_is_valid_and_documented():
     """The package's tables: one card folder each, only entries, the count the README's row
-    states (the H100 table of session 53: 839; the H200 table of session 55: 824 reach and
-    606 pointer results)."""
-    want = {"NVIDIA_H100_80GB_HBM3-jaxlib0.11.2.tgz": (CARD, 839),
+    states (the H100 table: session 53's 839 reach and session 56's 610 pointer results; the
+    H200 table of session 55: 824 reach and 606 pointer results)."""
+    want = {"NVIDIA_H100_80GB_HBM3-jaxlib0.11.2.tgz": (CARD, 1449),
             "NVIDIA_H200-jaxlib0.11.2.tgz": ("ed0e56ab8b2a0ecb", 1430)}
     tables = sorted(autotune.TABLE_DIR.glob("*.tgz"))
     assert [t.name for t in tables] == sorted(want), tables
