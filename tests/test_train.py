@@ -4,6 +4,7 @@ compiled step of the default tiny config is shared through module-scoped fixture
 
 from __future__ import annotations
 
+import importlib
 import shutil
 
 import jax
@@ -121,6 +122,19 @@ def test_hvat_writes_finite_confident_transitions(built):
     assert np.isfinite(conf).all() and (conf >= 0).all() and (conf <= 1).all()
     assert np.isfinite(np.asarray(hv.data.obs[0, :size])).all()
     assert float(np.asarray(m["hvat/rounds"]).sum()) > 0
+    # the solver's effort (round-weighted means over the chunk): every iteration of a problem
+    # runs at least one backward pass, the batch's slowest problem at least the mean, and a
+    # pass runs at most one search of num_parallel_alphas rollouts (or the sequential grid)
+    red = train_loop.reduce_chunk(m)
+    p = cfg.planner
+    ilqr_mod = importlib.import_module("dexjax.planner.ilqr")  # planner.ilqr is the solver
+    chunk = ilqr_mod._chunk_size(p)
+    per_search = (p.num_parallel_alphas if p.line_search == "parallel"
+                  else -(-ilqr_mod._num_alphas(p) // chunk) * chunk)
+    assert red["hvat/iterations"] > 0
+    assert red["hvat/backward_passes"] >= red["hvat/iterations"], red
+    assert red["hvat/backward_passes_max"] >= red["hvat/backward_passes"], red
+    assert 0 < red["hvat/rollouts"] <= red["hvat/backward_passes"] * per_search, red
 
 
 # Slow-marked in session 19 (~100 s: a second compile of the tiny HVAT step; test_train.py is

@@ -457,6 +457,12 @@ def make(cfg: Config, env) -> tuple[Callable, Callable]:
             "hvat/cost_initial": info.cost_initial.mean(),
             "hvat/cost_final": info.cost_final.mean(),
             "hvat/iterations": info.iterations.astype(jnp.float32).mean(),
+            # The solver's effort: backward passes (LM retries included) and line-search
+            # rollouts a problem, and the round's slowest problem (a batched while loop runs
+            # until it is done, so the max, not the mean, sets the round's time).
+            "hvat/backward_passes": info.num_backward_passes.astype(jnp.float32).mean(),
+            "hvat/backward_passes_max": info.num_backward_passes.max().astype(jnp.float32),
+            "hvat/rollouts": info.num_rollouts.astype(jnp.float32).mean(),
             "hvat/mu": info.mu.mean(),
             "hvat/conf_mean": tr.conf.mean(),
             "hvat/reward_mean": tr.reward.mean(),
