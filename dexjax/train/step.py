@@ -458,8 +458,10 @@ def make(cfg: Config, env) -> tuple[Callable, Callable]:
             "hvat/cost_final": info.cost_final.mean(),
             "hvat/iterations": info.iterations.astype(jnp.float32).mean(),
             # The solver's effort: backward passes (LM retries included) and line-search
-            # rollouts a problem, and the round's slowest problem (a batched while loop runs
-            # until it is done, so the max, not the mean, sets the round's time).
+            # rollouts a problem, and the batch's most passes: a batched while loop runs each
+            # iteration's retries until its slowest problem is done, so the round runs at
+            # least that many passes (the sum over iterations of each one's max), whatever
+            # the mean.
             "hvat/backward_passes": info.num_backward_passes.astype(jnp.float32).mean(),
             "hvat/backward_passes_max": info.num_backward_passes.max().astype(jnp.float32),
             "hvat/rollouts": info.num_rollouts.astype(jnp.float32).mean(),
