@@ -40,6 +40,8 @@
 #   pchunk  the same strictly cold (train.autotune_table=false)
 #   plong   `ptable` for 48 000 env steps (session 56: the pointer to 0.9 normalised with the
 #           library's defaults, the tables on; six evaluations, the oracle of root seed 0's goals)
+#   pcap    `plong` with planner.max_retries=1 (session 56: at most one LM retry an iteration;
+#           is the pointer chunk's growth the batched solve waiting for its slowest problem?)
 #   record  after another arm (not first): `python -m dexjax.autotune check` and `record` of the
 #           arm just before it (its compile cache), into $AB_TABLE_DIR/<card>-jaxlib<version>.tgz
 #           (default dexjax/autotune_tables, so later `table`/`ptable` arms of the call read it;
@@ -113,6 +115,7 @@ for a in $ARMS; do
     ptable) ARGS=$P_TABLE_ARGS arm "$a" "$c" pointer:hvat_sac_p512:240 ;;
     pchunk) ARGS="${P_TABLE_ARGS},train.autotune_table=false" arm "$a" "$c" pointer:hvat_sac_p512:240 ;;
     plong) ARGS=$P_LONG_ARGS arm "$a" "$c" pointer:hvat_sac_p512:280 ;;
+    pcap) ARGS="${P_LONG_ARGS},planner.max_retries=1" arm "$a" "$c" pointer:hvat_sac_p512:280 ;;
     record)
       [ -n "$prev" ] || { echo "record: no arm before it to record" >&2; exit 3; }
       card=${AB_CARD:-$(nvidia-smi --query-gpu=name --format=csv,noheader | head -1)}

@@ -139,6 +139,12 @@ class PlannerConfig:
     """Below this mu is set to 0 (Tassa et al. 2012)."""
     mu_max: float = 10.0
     """Largest mu; beyond it the iteration gives up (Table 3: 10)."""
+    max_retries: int = -1
+    """LM retries an iteration may take (backward passes after its first, each with mu grown)
+    before the problem gives up as it does past ``mu_max``; -1 (default, the paper): until mu
+    passes ``mu_max`` (with the defaults 3 retries from mu0, 8 from mu = 0). Not in the paper: a cap
+    bounds a batched solve's time, since a vmapped round waits each iteration for its slowest
+    problem's retries."""
     delta0: float = 1.5
     """Base factor of the mu schedule (Table 3: Delta_0 = 1.5)."""
     delta_star: float = 1.2
@@ -526,6 +532,10 @@ class Config:
         _nonnegative("planner.mu_min", p.mu_min)
         if not p.mu_max > p.mu0:
             raise ValueError(f"planner.mu_max must be > planner.mu0 ({p.mu0}), got {p.mu_max}")
+        if (isinstance(p.max_retries, bool) or not isinstance(p.max_retries, int)
+                or p.max_retries < -1):
+            raise ValueError("planner.max_retries must be an int >= -1 (-1: until mu passes "
+                             f"mu_max), got {p.max_retries!r}")
         for name in ("delta0", "delta_star", "alpha_decay"):
             v = getattr(p, name)
             if not v > 1.0:

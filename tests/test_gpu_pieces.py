@@ -194,7 +194,8 @@ def test_compile_ab_record_packs_the_previous_arms_cache_as_a_table(tmp_path):
     arm's compile cache into ``<card>-jaxlib<version>.tgz`` (spaces of the card's name as _),
     copied back with check.txt under ``record/``; the pointer arms ``ptable`` (table on) and
     ``pchunk`` (strictly cold) run the 512-unit model's variant, ``plong`` (table on) for 48 000
-    env steps; ``record`` first stops, rc 3."""
+    env steps and ``pcap`` as ``plong`` with one LM retry an iteration; ``record`` first
+    stops, rc 3."""
     env, out, ab, cache = _ab_env(tmp_path, "record")
     tables = tmp_path / "tables"
     env.update(AB_RECORD_PY=sys.executable, AB_CARD="NVIDIA H200", AB_TABLE_DIR=str(tables))
@@ -205,7 +206,7 @@ def test_compile_ab_record_packs_the_previous_arms_cache_as_a_table(tmp_path):
     py = Path(env["PYTHON"])
     py.write_text(PY_STUB + 'd="$JAX_COMPILATION_CACHE_DIR/xla_gpu_per_fusion_autotune_cache_dir'
                   '/0123abcd"; mkdir -p "$d"; echo tiling > "$d/deadbeef.pb"\n')
-    env["ARMS"] = "pchunk record ptable plong"
+    env["ARMS"] = "pchunk record ptable plong pcap"
     r = subprocess.run(["bash", "bench/gpu_compile_ab.sh"], cwd=REPO, env=env,
                        capture_output=True, text=True)
     assert r.returncode == 0, (r.returncode, r.stderr[-800:])
@@ -217,7 +218,7 @@ def test_compile_ab_record_packs_the_previous_arms_cache_as_a_table(tmp_path):
     assert f"from pchunk ({cache}/jc_pchunk)" in check, check
     assert "0123abcd: 1 results, 0 in dexjax's tables, 1 in none" in check, check
     assert f"{name}: 1 autotune results" in check, check
-    lines = {a: (ab / a / "events.jsonl").read_text() for a in ("pchunk", "ptable", "plong")}
+    lines = {a: (ab / a / "events.jsonl").read_text() for a in ("pchunk", "ptable", "plong", "pcap")}
     for a, line in lines.items():
         assert "--tasks pointer --methods hvat_sac_p512 " in line, (a, line)
         assert ("hvat_sac_p512=hvat_sac:dynamics.angle_prior=true,dynamics.chi=0.0,"
@@ -227,6 +228,9 @@ def test_compile_ab_record_packs_the_previous_arms_cache_as_a_table(tmp_path):
     assert "autotune_table" not in lines["ptable"], lines["ptable"]
     assert "autotune_table" not in lines["plong"], lines["plong"]
     assert "--env-steps 48000" in lines["plong"], lines["plong"]
+    assert "train.model_updates_per_round=200,planner.max_retries=1" in lines["pcap"]
+    assert "--env-steps 48000" in lines["pcap"] and "max_retries" not in lines["plong"]
+    assert "autotune_table" not in lines["pcap"], lines["pcap"]
     assert "--env-steps 16000" in lines["ptable"] and "--env-steps 16000" in lines["pchunk"]
     with tarfile.open(out / "ab.tgz") as t:
         names = {m.name.lstrip("./") for m in t.getmembers() if m.isfile()}

@@ -101,6 +101,30 @@ def test_indefinite_cost_raises_mu_without_nan(x64):
         assert float(info.cost_final) <= float(info.cost_initial)
 
 
+def test_max_retries_caps_the_lm_retries_of_an_iteration(x64):
+    """``max_retries = k``: an iteration takes at most 1 + k backward passes, then the problem
+    gives up as past μ_max (the indefinite problem above: its first pass fails, so it stops
+    after exactly 1 + k passes in its first iteration, with the initial trajectory); a cap
+    above the schedule's own count changes nothing."""
+    A, B, Q, R, Qf, x0 = _lq_problem(1)
+    args = (linear, quadratic, jnp.asarray(x0), 0.1 * jnp.ones((H_LQ, M_LQ)))
+    params = ((jnp.asarray(A), 0.01 * jnp.asarray(B)),
+              (jnp.asarray(Q), -jnp.eye(M_LQ), jnp.asarray(Qf)))
+    ref_cfg = PlannerConfig(horizon=H_LQ)
+    X0, U0, i0 = planner.ilqr(*args, ref_cfg, *params)
+    assert int(i0.num_backward_passes) == 4, i0  # at mu0 = 0.1, 0.18, 0.49, 1.97; then 12.0
+    for k in (0, 2):
+        X, U, info = planner.ilqr(*args, dataclasses.replace(ref_cfg, max_retries=k), *params)
+        assert int(info.num_backward_passes) == 1 + k and int(info.iterations) == 1, (k, info)
+        assert not bool(info.converged) and float(info.mu) <= ref_cfg.mu_max
+        np.testing.assert_array_equal(U, args[3])
+        assert float(info.cost_final) == float(info.cost_initial)
+    for k in (3, 50):  # 3 retries after the first pass: the schedule's own count here
+        X, U, info = planner.ilqr(*args, dataclasses.replace(ref_cfg, max_retries=k), *params)
+        for a, b in zip(jax.tree.leaves((X, U, info)), jax.tree.leaves((X0, U0, i0))):
+            np.testing.assert_array_equal(a, b)
+
+
 # ---------------------------------------------------------------------- random nonlinear problems
 N_NL, M_NL, HID = 3, 2, 8
 
@@ -331,6 +355,28 @@ def test_chunked_sequential_search_equals_one_at_a_time(x64, chunk):
     np.testing.assert_array_equal(ic.num_backward_passes, ir.num_backward_passes)
     np.testing.assert_array_equal(ic.alpha, ir.alpha)
     assert np.all(np.asarray(ic.num_rollouts) >= np.asarray(ir.num_rollouts))
+
+
+def test_max_retries_bounds_a_batched_solve(x64):
+    """On a vmapped batch of random nonlinear problems: with ``max_retries = 1`` every
+    problem runs at most 2 passes an iteration, never costs more than its start, and the
+    batch as a whole runs no more passes than the uncapped solve; a cap of 50 equals it."""
+    kp, kx, ku, kg = jax.random.split(jax.random.PRNGKey(5), 4)
+    params = _mlp_params(kp)
+    X0 = jax.random.normal(kx, (8, N_NL))
+    U0 = jax.random.normal(ku, (8, 10, M_NL))
+    goals = 2.0 * jax.random.normal(kg, (8, N_NL))
+    ref_cfg = PlannerConfig(horizon=10, max_iterations=6)
+    _, Ur, ir = _batch(ref_cfg, params, X0, U0, goals)
+    assert np.any(np.asarray(ir.num_backward_passes) > np.asarray(ir.iterations)), \
+        "no retries in the reference batch: the test would not test the cap"
+    _, Uc, ic = _batch(dataclasses.replace(ref_cfg, max_retries=1), params, X0, U0, goals)
+    assert np.all(np.asarray(ic.num_backward_passes) <= 2 * np.asarray(ic.iterations))
+    assert np.all(np.asarray(ic.cost_final) <= np.asarray(ic.cost_initial))
+    assert int(np.sum(ic.num_backward_passes)) <= int(np.sum(ir.num_backward_passes))
+    _, Ub, ib = _batch(dataclasses.replace(ref_cfg, max_retries=50), params, X0, U0, goals)
+    np.testing.assert_array_equal(Ub, Ur)
+    np.testing.assert_array_equal(ib.num_backward_passes, ir.num_backward_passes)
 
 
 @pytest.mark.parametrize("over", [{"scan_unroll": 10}, {"scan_unroll": 3},

@@ -24,6 +24,9 @@ Regularisation schedule (Tassa, Erez & Todorov 2012, Sec. II-F) and Table 3's sy
   falls below ``μ_min``.
 * From μ0 = 0.1 with Δ* = 1.2, four consecutive increases give μ = 0.18, 0.49, 1.97, 12.0:
   the fourth exceeds μ_max, the solve stops and returns the best trajectory found so far.
+  From μ = 0 (after accepted steps) it takes nine. ``max_retries`` (not in the paper, off by
+  default) stops after that many retries (passes after the first) in one iteration instead: under ``vmap`` the
+  batch runs each iteration's retries until its slowest problem is done.
 """
 
 from __future__ import annotations
@@ -337,7 +340,10 @@ def ilqr(dynamics_fn: DynamicsFn, cost_fn: CostFn, x0: jax.Array, U0: jax.Array,
     def inner(c: _OuterCarry, lin, active) -> _InnerCarry:
         def cond(s: _InnerCarry):
             # ``active``: under vmap a finished problem must not keep the batched loop going.
-            return active & (~s.trial.found) & (~s.small) & (s.mu <= cfg.mu_max)
+            go = active & (~s.trial.found) & (~s.small) & (s.mu <= cfg.mu_max)
+            if cfg.max_retries >= 0:  # planner.max_retries: at most 1 + max_retries passes
+                go = go & (s.passes - c.passes <= cfg.max_retries)
+            return go
 
         def body(s: _InnerCarry):
             bp = backward_pass(lin, s.mu, cfg.regularization, cfg.scan_unroll,
