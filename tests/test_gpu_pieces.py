@@ -218,7 +218,8 @@ def test_compile_ab_record_packs_the_previous_arms_cache_as_a_table(tmp_path):
     assert f"from pchunk ({cache}/jc_pchunk)" in check, check
     assert "0123abcd: 1 results, 0 in dexjax's tables, 1 in none" in check, check
     assert f"{name}: 1 autotune results" in check, check
-    lines = {a: (ab / a / "events.jsonl").read_text() for a in ("pchunk", "ptable", "plong", "pcap")}
+    lines = {a: (ab / a / "events.jsonl").read_text()
+             for a in ("pchunk", "ptable", "plong", "pcap")}
     for a, line in lines.items():
         assert "--tasks pointer --methods hvat_sac_p512 " in line, (a, line)
         assert ("hvat_sac_p512=hvat_sac:dynamics.angle_prior=true,dynamics.chi=0.0,"

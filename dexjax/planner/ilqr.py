@@ -25,8 +25,8 @@ Regularisation schedule (Tassa, Erez & Todorov 2012, Sec. II-F) and Table 3's sy
 * From μ0 = 0.1 with Δ* = 1.2, four consecutive increases give μ = 0.18, 0.49, 1.97, 12.0:
   the fourth exceeds μ_max, the solve stops and returns the best trajectory found so far.
   From μ = 0 (after accepted steps) it takes nine. ``max_retries`` (not in the paper, off by
-  default) stops after that many retries (passes after the first) in one iteration instead: under ``vmap`` the
-  batch runs each iteration's retries until its slowest problem is done.
+  default) stops after that many retries (passes after the first) in one iteration instead:
+  under ``vmap`` the batch runs each iteration's retries until its slowest problem is done.
 """
 
 from __future__ import annotations
